@@ -1,0 +1,63 @@
+"""The ``covphoto`` console script: one entry point, one subcommand per job.
+
+This module is the composition root of the project: it is the only place in
+``covphoto`` that imports ``mission`` and ``sim`` (lazily, per subcommand), so
+the pure library never depends on the flight or simulation code.
+
+Each subcommand lives in its own module exposing ``HELP`` (one line),
+``configure(parser)`` and ``run(args) -> int``.  Bad input raises
+:class:`covphoto.errors.InputError`; it is reported here as one line on stderr
+with exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Sequence
+
+from covphoto.errors import InputError
+
+# name -> module.  Order is the order shown by ``covphoto --help``.
+COMMANDS: dict[str, str] = {
+    "plan": "covphoto.commands.plan",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the top-level parser with every registered subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="covphoto",
+        description="Second-order coverage control for multi-UAV photogrammetry.",
+    )
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name, module_name in COMMANDS.items():
+        module = importlib.import_module(module_name)
+        p = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        module.configure(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the console script; returns the process exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args._run(args) or 0)
+    except InputError as exc:
+        print(f"covphoto {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"covphoto {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
