@@ -1,0 +1,262 @@
+"""The safety filter between the coverage controller and the vehicles (pure maths, no I/O).
+
+Each agent's nominal velocity ``u_nom`` (from ``covphoto``) is replaced by the
+velocity closest to it that satisfies three kinds of linear constraints, then
+scaled into the speed limit.  The agents are single integrators held for one
+control period ``dt``: ``p_i(k+1) = p_i(k) + dt * u_i``.
+
+Minimum separation (a discrete-time control barrier function)
+    For the pair (i, j) let ``d = p_i - p_j``, ``w = u_i - u_j`` and
+    ``h = |d|^2 - d_min^2``.  Then exactly
+    ``|d + dt w|^2 = |d|^2 + 2 dt d.w + dt^2 |w|^2 >= |d|^2 + 2 dt d.w``,
+    so the linear constraint ``2 dt d.w >= -gamma h`` with ``0 < gamma <= 1``
+    gives ``h(k+1) >= (1 - gamma) h(k) >= 0``: a pair that starts at least
+    ``d_min`` apart stays at least ``d_min`` apart, for any step length.  The
+    constraint is split evenly between the two agents,
+    ``d.u_i >= -gamma h / (4 dt)`` for agent i and the mirror for agent j, so that
+    each agent can enforce its half from positions alone: the centralised fleet
+    loop and a decentralised ``covphoto agent`` apply the same filter and get
+    the same velocities.
+
+Geofence
+    For the convex region ``Q = {x : A x <= c}`` the constraint
+    ``A (p_i + dt u_i) <= max(c, A p_i)`` keeps an agent inside Q, and never
+    lets one that is (for instance just after take-off) outside Q move further
+    out across any edge.
+
+Speed limit
+    Every constraint above is satisfied by ``u_i = 0`` (``h >= 0``, ``p_i`` not
+    further out than itself), so the feasible set is a convex polygon that
+    contains 0.  Scaling a feasible velocity towards 0 stays feasible; the
+    speed limit is therefore applied last, by scaling, without breaking the
+    other guarantees.
+
+The per-agent problem ``min |u - u_nom|^2`` subject to the half-planes is a
+two-variable QP solved exactly by enumeration (the optimum is ``u_nom`` itself,
+the projection on one constraint line, or the intersection of two).  If
+rounding ever makes no candidate feasible, the agent is given ``u = 0``, which
+always is.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+_TOL = 1e-12
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """Parameters of the safety filter.
+
+    Attributes
+    ----------
+    dt : float
+        Control period, seconds (the fleet loop's 1 / rate).
+    max_speed : float
+        Horizontal speed limit, m/s.
+    min_separation : float
+        Distance the filter keeps between every pair, metres (configure it with
+        a margin above the separation you need, to absorb tracking lag).
+    fence : tuple of (numpy.ndarray, numpy.ndarray) or None
+        ``(A, c)``: Q as ``{x : A x <= c}`` (see :func:`fence_from_vertices`);
+        None disables the geofence.
+    gamma : float
+        Barrier decay per step in (0, 1]: the largest fraction of the remaining
+        separation slack a pair may use up in one period.
+    """
+
+    dt: float
+    max_speed: float
+    min_separation: float
+    fence: tuple[np.ndarray, np.ndarray] | None = None
+    gamma: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not self.dt > 0:
+            raise ValueError("dt must be > 0")
+        if not self.max_speed > 0:
+            raise ValueError("max_speed must be > 0")
+        if not self.min_separation >= 0:
+            raise ValueError("min_separation must be >= 0")
+        if not 0 < self.gamma <= 1:
+            raise ValueError("gamma must be in (0, 1]")
+
+
+def fence_from_vertices(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Half-plane form ``A x <= c`` of a convex polygon.
+
+    Parameters
+    ----------
+    vertices : numpy.ndarray
+        (m, 2) vertices of a convex polygon, either orientation.
+
+    Returns
+    -------
+    A : numpy.ndarray
+        (m, 2) outward unit normals.
+    c : numpy.ndarray
+        (m,) offsets.
+    """
+    V = np.asarray(vertices, dtype=float)
+    if V.ndim != 2 or V.shape[1] != 2 or len(V) < 3:
+        raise ValueError("vertices must be an (m >= 3, 2) array")
+    area2 = np.sum(V[:, 0] * np.roll(V[:, 1], -1) - np.roll(V[:, 0], -1) * V[:, 1])
+    if area2 < 0:
+        V = V[::-1]
+    E = np.roll(V, -1, axis=0) - V
+    N = np.column_stack([E[:, 1], -E[:, 0]])  # outward for a CCW polygon
+    N /= np.linalg.norm(N, axis=1, keepdims=True)
+    return N, np.einsum("ij,ij->i", N, V)
+
+
+def agent_constraints(
+    p_i: np.ndarray, others: np.ndarray, limits: SafetyLimits
+) -> tuple[np.ndarray, np.ndarray]:
+    """Half-planes ``G u <= b`` that agent i's velocity must satisfy.
+
+    Parameters
+    ----------
+    p_i : numpy.ndarray
+        (2,) position of agent i.
+    others : numpy.ndarray
+        (k, 2) positions of the other agents.
+    limits : SafetyLimits
+
+    Returns
+    -------
+    G : numpy.ndarray
+        (m, 2) constraint normals.
+    b : numpy.ndarray
+        (m,) bounds; ``b >= 0`` always, so ``u = 0`` is feasible.
+    """
+    p_i = np.asarray(p_i, dtype=float)
+    others = np.asarray(others, dtype=float).reshape(-1, 2)
+    rows, rhs = [], []
+    if len(others):
+        D = p_i - others  # (k, 2)
+        h = np.einsum("ij,ij->i", D, D) - limits.min_separation**2
+        # d.u >= -gamma h / (4 dt)  <=>  -d.u <= gamma max(h, 0) / (4 dt)
+        rows.append(-D)
+        rhs.append(limits.gamma * np.maximum(h, 0.0) / (4.0 * limits.dt))
+    if limits.fence is not None:
+        A, c = limits.fence
+        # A (p + dt u) <= max(c, A p)  <=>  A u <= (max(c, A p) - A p) / dt
+        Ap = A @ p_i
+        rows.append(A)
+        rhs.append((np.maximum(c, Ap) - Ap) / limits.dt)
+    if not rows:
+        return np.zeros((0, 2)), np.zeros(0)
+    return np.vstack(rows), np.concatenate(rhs)
+
+
+def project_halfplanes(u_nom: np.ndarray, G: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Exact solution of ``min |u - u_nom|^2`` s.t. ``G u <= b`` in two variables.
+
+    Assumes ``b >= 0`` (0 is feasible); returns 0 if rounding leaves no
+    feasible candidate.
+    """
+    u_nom = np.asarray(u_nom, dtype=float)
+    if len(G) == 0:
+        return u_nom.copy()
+    scale = 1.0 + np.abs(b) + np.linalg.norm(G, axis=1) * np.linalg.norm(u_nom)
+    tol = 1e-9 * scale
+
+    def feasible(U: np.ndarray) -> np.ndarray:
+        return np.all(U @ G.T <= b + tol, axis=1)
+
+    if feasible(u_nom[None])[0]:
+        return u_nom.copy()
+    nn = np.einsum("ij,ij->i", G, G)
+    ok = nn > _TOL
+    Gk, bk, nk = G[ok], b[ok], nn[ok]
+    # projections of u_nom onto each line G_k u = b_k
+    cands = [u_nom - ((Gk @ u_nom - bk) / nk)[:, None] * Gk]
+    # pairwise intersections of lines
+    m = len(Gk)
+    if m >= 2:
+        I, J = np.triu_indices(m, 1)
+        a1, a2 = Gk[I], Gk[J]
+        det = a1[:, 0] * a2[:, 1] - a1[:, 1] * a2[:, 0]
+        good = np.abs(det) > 1e-12
+        I, J, a1, a2, det = I[good], J[good], a1[good], a2[good], det[good]
+        b1, b2 = bk[I], bk[J]
+        x = (b1 * a2[:, 1] - b2 * a1[:, 1]) / det
+        y = (a1[:, 0] * b2 - a2[:, 0] * b1) / det
+        cands.append(np.column_stack([x, y]))
+    C = np.vstack(cands)
+    C = C[feasible(C)]
+    if len(C) == 0:
+        return np.zeros(2)
+    best = C[np.argmin(np.sum((C - u_nom) ** 2, axis=1))]
+    return best
+
+
+def clip_speed(u: np.ndarray, max_speed: float) -> np.ndarray:
+    """Scale ``u`` (.., 2) so that no row is faster than ``max_speed``."""
+    u = np.asarray(u, dtype=float)
+    s = np.linalg.norm(u, axis=-1, keepdims=True)
+    return np.where(s > max_speed, u * (max_speed / np.maximum(s, _TOL)), u)
+
+
+def filter_agent(p_i: np.ndarray, u_nom: np.ndarray, others: np.ndarray, limits: SafetyLimits) -> np.ndarray:
+    """Safe velocity for one agent from its own position and the others' (decentralised form).
+
+    Parameters
+    ----------
+    p_i : numpy.ndarray
+        (2,) own position.
+    u_nom : numpy.ndarray
+        (2,) nominal velocity (the coverage controller's).
+    others : numpy.ndarray
+        (k, 2) positions of the other agents it knows of.
+    limits : SafetyLimits
+
+    Returns
+    -------
+    numpy.ndarray
+        (2,) velocity satisfying separation, geofence and speed limit.
+    """
+    G, b = agent_constraints(p_i, others, limits)
+    u = project_halfplanes(u_nom, G, b)
+    u = clip_speed(u, limits.max_speed)
+    # Final guard: anything rounding let through is replaced by the always-safe 0.
+    if len(G) and np.any(G @ u > b + 1e-9 * (1.0 + np.abs(b))):
+        return np.zeros(2)
+    return u
+
+
+def filter_velocities(P: np.ndarray, U_nom: np.ndarray, limits: SafetyLimits) -> np.ndarray:
+    """Safe velocities for the whole fleet (row i is :func:`filter_agent` for agent i).
+
+    Parameters
+    ----------
+    P : numpy.ndarray
+        (n, 2) positions.
+    U_nom : numpy.ndarray
+        (n, 2) nominal velocities.
+    limits : SafetyLimits
+
+    Returns
+    -------
+    numpy.ndarray
+        (n, 2) filtered velocities.
+    """
+    P = np.asarray(P, dtype=float).reshape(-1, 2)
+    U_nom = np.asarray(U_nom, dtype=float).reshape(-1, 2)
+    out = np.empty_like(U_nom)
+    for i in range(len(P)):
+        out[i] = filter_agent(P[i], U_nom[i], np.delete(P, i, axis=0), limits)
+    return out
+
+
+def min_pairwise_distance(P: np.ndarray) -> float:
+    """Smallest distance between two rows of ``P`` (``inf`` for fewer than two)."""
+    P = np.asarray(P, dtype=float).reshape(-1, 2)
+    if len(P) < 2:
+        return float("inf")
+    D = np.linalg.norm(P[:, None, :] - P[None, :, :], axis=-1)
+    iu = np.triu_indices(len(P), 1)
+    return float(D[iu].min())
