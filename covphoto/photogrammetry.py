@@ -1,0 +1,288 @@
+"""Photogrammetry with pycolmap (COLMAP's own bindings): feature counts and reconstruction.
+
+A leaf module: it reads images and writes a COLMAP database, models and a PLY
+point cloud; nothing else in :mod:`covphoto` imports it.
+
+The pipeline is COLMAP's incremental structure-from-motion with three changes
+from its defaults, each for a reason seen on nadir images of a synthetic world
+(pycolmap 4.2.1):
+
+- the known pinhole intrinsics are given and held fixed (``ba_refine_*`` off):
+  the camera is ours, so there is nothing to self-calibrate;
+- watermark detection is off: two nadir views of a flat floor with objects move
+  mostly by a translation, which COLMAP's watermark test (a pure border-region
+  translation) mistakes for a watermark, dropping good pairs;
+- the minimum model size is 2 images instead of 10: a world with several object
+  groups can give several small, separate models, and the point count of the
+  largest must not depend on a threshold that silently drops it.
+
+Every random choice is seeded (``pycolmap.set_random_seed``, the RANSAC seed of
+two-view verification, the mapper, triangulator and pipeline seeds) and mapping
+runs on one thread, so the same images give the same model.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+
+
+@dataclass(frozen=True)
+class ModelSummary:
+    """One reconstructed model: registered image names and 3D point count."""
+
+    registered: int
+    points: int
+    images: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class ReconstructionResult:
+    """What a reconstruction of an image set gave.
+
+    Attributes
+    ----------
+    images : int
+        Images offered (readable or not).
+    points : int
+        3D points of the largest model (most registered images, then most points).
+    registered : int
+        Images registered in the largest model.
+    discarded : int
+        Images not in the largest model (``images - registered``).
+    discarded_images : tuple of str
+        Their names.
+    models : tuple of ModelSummary
+        Every model COLMAP returned (models can share images, so their points
+        are not added up anywhere).
+    mean_reprojection_error : float
+        Of the largest model, pixels (NaN without a model).
+    features : dict
+        SIFT keypoints per image name.
+    wall_time : float
+        Seconds for extraction, matching and mapping.
+    ply : str or None
+        Path of the written point cloud of the largest model.
+    message : str
+        Empty on success, else why there is no model.
+    """
+
+    images: int
+    points: int
+    registered: int
+    discarded: int
+    discarded_images: tuple[str, ...]
+    models: tuple[ModelSummary, ...]
+    mean_reprojection_error: float
+    features: dict[str, int] = field(default_factory=dict)
+    wall_time: float = 0.0
+    ply: str | None = None
+    message: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dictionary."""
+        d = asdict(self)
+        d["models"] = [asdict(m) for m in self.models]
+        d["discarded_images"] = list(self.discarded_images)
+        err = self.mean_reprojection_error
+        d["mean_reprojection_error"] = None if not np.isfinite(err) else float(err)
+        return d
+
+
+def list_images(image_dir: str | os.PathLike) -> list[str]:
+    """Sorted names of the image files directly inside ``image_dir``."""
+    p = Path(image_dir)
+    return sorted(f.name for f in p.iterdir() if f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES)
+
+
+def _readable(path: Path) -> tuple[int, int] | None:
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None or img.size == 0:
+        return None
+    return int(img.shape[1]), int(img.shape[0])
+
+
+def _extraction_options(num_threads: int, max_features: int) -> Any:
+    import pycolmap
+
+    opts = pycolmap.FeatureExtractionOptions()
+    opts.num_threads = num_threads
+    opts.use_gpu = False
+    opts.sift.max_num_features = max_features
+    return opts
+
+
+def count_features(images: list[str | os.PathLike], num_threads: int = 1, max_features: int = 8192
+                   ) -> list[int]:
+    """SIFT keypoints in each image (pycolmap's extractor, as used by :func:`reconstruct`).
+
+    Unreadable images count 0 features.
+    """
+    import cv2
+    import pycolmap
+
+    sift = pycolmap.Sift(_extraction_options(num_threads, max_features), device=pycolmap.Device.cpu)
+    counts = []
+    for path in images:
+        img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            counts.append(0)
+            continue
+        keypoints, _ = sift.extract(np.ascontiguousarray(img))
+        counts.append(int(len(keypoints)))
+    return counts
+
+
+def _empty(n: int, names: list[str], message: str, t0: float, features: dict[str, int] | None = None
+           ) -> ReconstructionResult:
+    return ReconstructionResult(images=n, points=0, registered=0, discarded=n, discarded_images=tuple(names),
+                                models=(), mean_reprojection_error=float("nan"), features=features or {},
+                                wall_time=time.perf_counter() - t0, message=message)
+
+
+def reconstruct(image_dir: str | os.PathLike, work_dir: str | os.PathLike, camera_params: str | None = None,
+                seed: int = 0, num_threads: int = 2, max_features: int = 8192,
+                min_model_size: int = 2) -> ReconstructionResult:
+    """Reconstruct the images in ``image_dir`` with pycolmap; write the database, models and PLY to ``work_dir``.
+
+    Parameters
+    ----------
+    image_dir : path
+        Folder of images (only files directly inside it are used).
+    work_dir : path
+        Folder for ``database.db``, ``sparse/`` and ``points.ply`` (replaced).
+    camera_params : str, optional
+        COLMAP ``PINHOLE`` parameters ``"fx,fy,cx,cy"``, held fixed; COLMAP
+        guesses and refines a simple pinhole when omitted.
+    seed : int
+        Seed of every random choice.
+    num_threads : int
+        Threads for feature extraction and matching (mapping uses one).
+    max_features : int
+        SIFT keypoints kept per image.
+    min_model_size : int
+        Smallest model (images) COLMAP keeps.
+
+    Returns
+    -------
+    ReconstructionResult
+        With ``points == 0`` and a ``message`` (never an exception) for an
+        empty folder, unreadable images or images that share nothing.
+    """
+    import pycolmap
+
+    t0 = time.perf_counter()
+    image_dir, work_dir = Path(image_dir), Path(work_dir)
+    if not image_dir.is_dir():
+        return _empty(0, [], f"{image_dir} is not a directory", t0)
+    names = list_images(image_dir)
+    if not names:
+        return _empty(0, [], f"no images in {image_dir}", t0)
+    sizes = {n: _readable(image_dir / n) for n in names}
+    good = [n for n in names if sizes[n] is not None]
+    bad = [n for n in names if sizes[n] is None]
+    for n in bad:
+        log.warning("unreadable image %s: discarded", n)
+    if not good:
+        return _empty(len(names), names, f"none of the {len(names)} images in {image_dir} is readable", t0)
+
+    if work_dir.exists():
+        shutil.rmtree(work_dir)
+    (work_dir / "sparse").mkdir(parents=True)
+    db = work_dir / "database.db"
+    pycolmap.set_random_seed(seed)
+
+    reader = pycolmap.ImageReaderOptions()
+    if camera_params:
+        reader.camera_model = "PINHOLE"
+        reader.camera_params = camera_params
+    single = len({sizes[n] for n in good}) == 1
+    pycolmap.extract_features(db, image_dir, image_names=good,
+                              camera_mode=pycolmap.CameraMode.SINGLE if single else pycolmap.CameraMode.AUTO,
+                              reader_options=reader,
+                              extraction_options=_extraction_options(num_threads, max_features),
+                              device=pycolmap.Device.cpu)
+    with pycolmap.Database.open(str(db)) as database:
+        features = {im.name: int(database.num_keypoints_for_image(im.image_id))
+                    for im in database.read_all_images()}
+    if len(good) < 2:
+        return _empty(len(names), names, "one image cannot be reconstructed", t0, features)
+
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = num_threads
+    matching.use_gpu = False
+    verify = pycolmap.TwoViewGeometryOptions()
+    verify.detect_watermark = False
+    verify.ransac.random_seed = seed
+    pycolmap.match_exhaustive(db, matching_options=matching, verification_options=verify,
+                              device=pycolmap.Device.cpu)
+
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.num_threads = 1
+    opts.random_seed = seed
+    opts.mapper.random_seed = seed
+    opts.mapper.num_threads = 1
+    opts.triangulation.random_seed = seed
+    opts.min_model_size = min_model_size
+    opts.ignore_watermarks = True
+    opts.extract_colors = True
+    if camera_params:
+        opts.ba_refine_focal_length = False
+        opts.ba_refine_principal_point = False
+        opts.ba_refine_extra_params = False
+        opts.mapper.abs_pose_refine_focal_length = False
+        opts.mapper.abs_pose_refine_extra_params = False
+    models = pycolmap.incremental_mapping(db, image_dir, work_dir / "sparse", options=opts)
+    recs = [models[k] for k in sorted(models)]
+    if not recs:
+        return _empty(len(names), names, "no model: the images share too few features", t0, features)
+
+    def reg_names(rec: Any) -> tuple[str, ...]:
+        return tuple(sorted(rec.images[i].name for i in rec.reg_image_ids()))
+
+    summaries = tuple(ModelSummary(int(r.num_reg_images()), int(r.num_points3D()), reg_names(r)) for r in recs)
+    best = max(range(len(recs)), key=lambda i: (summaries[i].registered, summaries[i].points, -i))
+    rec = recs[best]
+    ply = work_dir / "points.ply"
+    rec.export_PLY(str(ply))
+    in_model = set(summaries[best].images)
+    discarded = tuple(n for n in names if n not in in_model)
+    return ReconstructionResult(
+        images=len(names), points=summaries[best].points, registered=summaries[best].registered,
+        discarded=len(discarded), discarded_images=discarded, models=summaries,
+        mean_reprojection_error=float(rec.compute_mean_reprojection_error()), features=features,
+        wall_time=time.perf_counter() - t0, ply=str(ply))
+
+
+def load_points(work_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points (N, 3), colours (N, 3) uint8 and camera centres (M, 3) of the largest model in ``work_dir``."""
+    import pycolmap
+
+    best, key = None, (-1, -1)
+    for sub in sorted((Path(work_dir) / "sparse").iterdir()):
+        if not sub.is_dir():
+            continue
+        rec = pycolmap.Reconstruction(str(sub))
+        k = (rec.num_reg_images(), rec.num_points3D())
+        if k > key:
+            best, key = rec, k
+    if best is None:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros((0, 3))
+    pts = best.points3D.values() if hasattr(best.points3D, "values") else best.points3D
+    xyz = np.array([p.xyz for p in pts]).reshape(-1, 3)
+    rgb = np.array([p.color for p in pts], dtype=np.uint8).reshape(-1, 3)
+    centres = np.array([best.images[i].projection_center() for i in best.reg_image_ids()]).reshape(-1, 3)
+    return xyz, rgb, centres
