@@ -1,0 +1,712 @@
+"""An emulated DJI Tello EDU speaking the Tello SDK 2.0 text protocol on UDP.
+
+:class:`EmulatedTello` is one drone: its flight model and its command
+interpreter, with no sockets and no clock of its own (``step(dt)`` and
+``handle(text, now)``), so it is tested deterministically.
+:class:`TelloEmulator` puts N of them on loopback UDP ports with one I/O thread
+and one physics thread, the way real Tellos sit on a station-mode network:
+
+- each drone listens for commands on its own (host, port) (a real Tello: its
+  own IP, port 8889) and answers from that same address;
+- after ``command`` it streams its state line at 10 Hz to UDP ``state_port``
+  (8890) of the host that sent ``command``, from its command address;
+- after ``streamon`` it streams H.264 video of its camera to UDP
+  ``video_port`` (11111) of that host, from its command address;
+- ``port STATE VIDEO`` moves those two destination ports.
+
+What it models (SDK 2.0 semantics; figures that the SDK does not give are
+this emulator's choices and are named here):
+
+- Commands are ignored until ``command``.  Control and set commands answer
+  ``ok`` when done (``takeoff`` after the climb, ``forward 50`` after the
+  move), refusals answer ``error`` (bad or out-of-range arguments),
+  ``error Motor stop`` (a flight command on the ground), ``error Not joystick``
+  (a second motion command while one runs); unknown words answer
+  ``unknown command: WORD``.  Read commands (``battery?``, ``speed?``, ...)
+  answer their value.  ``rc a b c d`` never answers.
+- ``rc``: a = right, b = forward, c = up, d = yaw clockwise, each -100..100,
+  held until the next ``rc``; full stick is :data:`RC_FULL_SPEED` m/s (the top
+  of the SDK's 10-100 cm/s speed range) horizontally and vertically and
+  :data:`RC_FULL_YAW` deg/s in yaw; velocity follows with a first-order lag and
+  an acceleration limit.
+- Auto-land: in the air, 15 s without a control command (``rc`` counts; read
+  commands do not) and the drone lands itself.  Battery drains in the air and
+  at rest; at :data:`LOW_BATTERY` percent it lands and refuses ``takeoff``.
+- Mission pads (``mon`` / ``moff`` / ``mdirection``): the nearest pad within
+  ``pad_range`` of the point below the drone is reported as ``mid``, ``x y z``
+  (cm, pad frame: x along the pad's heading, y to its left, z up) and ``mpry``
+  (degrees, yaw clockwise from the pad's x axis); none in view gives
+  ``mid:-1`` and -100s, detection off ``mid:-2`` and -200s.
+- State ``yaw`` is degrees clockwise from the power-on heading; ``vgx vgy vgz``
+  are dm/s along the power-on forward, right and down axes; ``h`` and ``tof``
+  are cm.
+- Faults for tests: ``drop_reply`` (probability a reply is lost),
+  ``garbage_reply`` (probability it is replaced by junk bytes), ``silent``
+  (the drone stops answering and stops sending state, as a drone that left the
+  network; it keeps flying and auto-lands after 15 s).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import selectors
+import socket
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+RC_FULL_SPEED = 1.0  # m/s at stick 100 (this emulator's choice: the SDK's 100 cm/s top speed)
+RC_FULL_YAW = 90.0  # deg/s at stick 100 (this emulator's choice)
+VELOCITY_LAG = 0.25  # s, first-order lag of the velocity loop
+MAX_ACCEL = 3.0  # m/s^2
+AUTO_LAND_AFTER = 15.0  # s without a command (SDK)
+TAKEOFF_HEIGHT = 0.8  # m, where "takeoff" ends
+CLIMB_SPEED = 0.8  # m/s during takeoff / land
+LOW_BATTERY = 10  # percent: lands, refuses takeoff
+STATE_RATE = 10.0  # Hz (SDK)
+
+_MOVES = {"up": (0, 0, 1), "down": (0, 0, -1), "left": (0, -1, 0), "right": (0, 1, 0), "forward": (1, 0, 0), "back": (-1, 0, 0)}
+_READS = ("speed?", "battery?", "time?", "wifi?", "sdk?", "sn?", "height?", "temp?", "attitude?", "baro?", "tof?", "acceleration?")
+
+
+def _wrap_deg(a: float) -> int:
+    return int(round((a + 180.0) % 360.0 - 180.0))
+
+
+@dataclass(frozen=True)
+class Pad:
+    """A mission pad on the floor: id 1..8, centre (east, north) m, heading rad (its x axis)."""
+
+    id: int
+    east: float
+    north: float
+    heading: float = 0.0
+
+
+@dataclass
+class Faults:
+    """Scripted faults of one emulated drone (see the module docstring)."""
+
+    drop_reply: float = 0.0
+    garbage_reply: float = 0.0
+    silent: bool = False
+
+
+@dataclass
+class _Motion:
+    """A command that answers when its motion is done."""
+
+    command: str
+    target: np.ndarray | None = None  # (3,) east, north, alt
+    target_heading: float | None = None
+    speed: float = 1.0
+    until: float = 0.0  # for timed motions (flip)
+    kind: str = "move"
+
+
+@dataclass
+class EmulatedTello:
+    """One emulated Tello: flight model plus SDK command interpreter.
+
+    Parameters
+    ----------
+    east, north : float
+        Start position on the floor, region frame, m.
+    heading : float
+        Power-on heading, radians counter-clockwise from east.
+    battery : float
+        Start battery, percent.
+    drain_air, drain_ground : float
+        Battery drain, percent per second in the air / on the ground.
+    pads : sequence of Pad
+        Mission pads on the floor.
+    pad_range : float
+        Horizontal distance (m) within which a pad below is detected (at 0.3-3 m).
+    index : int
+        Used for the serial number.
+    """
+
+    east: float = 0.0
+    north: float = 0.0
+    heading: float = math.pi / 2
+    battery: float = 100.0
+    drain_air: float = 0.12
+    drain_ground: float = 0.01
+    pads: Sequence[Pad] = ()
+    pad_range: float = 0.6
+    index: int = 0
+    faults: Faults = field(default_factory=Faults)
+
+    def __post_init__(self) -> None:
+        self.pos = np.array([self.east, self.north, 0.0])
+        self.vel = np.zeros(3)
+        self.yaw_rate = 0.0  # deg/s, clockwise positive
+        self.boot_heading = self.heading
+        self.sdk_mode = False
+        self.flying = False
+        self.landing = False
+        self.motion: _Motion | None = None
+        self.rc = (0, 0, 0, 0)
+        self.speed_cm = 100.0
+        self.mon = False
+        self.mdirection = 0
+        self.downvision = False
+        self.streaming = False
+        self.motor_time = 0.0
+        self.last_command = 0.0
+        self.auto_landings = 0
+        self.emergencies = 0
+        self.takeoffs = 0
+        self.landings = 0
+        self.commands: list[str] = []
+        self.state_port_override: int | None = None
+        self.video_port_override: int | None = None
+
+    # -- model ------------------------------------------------------------------
+
+    @property
+    def altitude(self) -> float:
+        """Height above the floor, m."""
+        return float(self.pos[2])
+
+    def _world_from_body(self, fwd: float, right: float) -> np.ndarray:
+        c, s = math.cos(self.heading), math.sin(self.heading)
+        return np.array([fwd * c + right * s, fwd * s - right * c])
+
+    def step(self, dt: float, now: float) -> list[str]:
+        """Advance the model by ``dt`` seconds; returns replies of motions that finished."""
+        done: list[str] = []
+        self.battery = max(0.0, self.battery - dt * (self.drain_air if self.flying else self.drain_ground))
+        if self.flying:
+            self.motor_time += dt
+            if not self.landing and now - self.last_command > AUTO_LAND_AFTER:
+                log.warning("tello %d: no command for %.0f s: auto-landing", self.index, AUTO_LAND_AFTER)
+                self.auto_landings += 1
+                self._begin_land(None)
+            elif not self.landing and self.battery <= LOW_BATTERY:
+                log.warning("tello %d: battery %.0f%%: landing", self.index, self.battery)
+                self._begin_land(None)
+        want = np.zeros(3)
+        want_yaw = 0.0
+        m = self.motion
+        if self.flying and m is not None:
+            if m.kind == "timed":
+                if now >= m.until:
+                    done.append("ok")
+                    self.motion = None
+            elif m.target is not None:
+                d = m.target - self.pos
+                dist = float(np.linalg.norm(d))
+                if dist < 0.01 and float(np.linalg.norm(self.vel)) < 0.05:
+                    self.pos = m.target.copy()
+                    self.vel[:] = 0.0
+                    self.motion = None
+                    if m.kind == "land":
+                        self._touch_down()
+                    if m.command:
+                        done.append("ok")
+                else:
+                    # slow down near the target so moves end on it
+                    v = min(m.speed, dist / max(VELOCITY_LAG, 1e-3), math.sqrt(2 * MAX_ACCEL * dist))
+                    want = d / max(dist, 1e-9) * v
+            elif m.target_heading is not None:
+                err = -_wrap_deg(math.degrees(m.target_heading - self.heading))  # clockwise degrees to go
+                if abs(err) <= 1:
+                    self.heading = m.target_heading
+                    self.motion = None
+                    done.append("ok")
+                else:
+                    want_yaw = math.copysign(min(RC_FULL_YAW, abs(err) / 0.2), err)
+        elif self.flying:
+            if self.faults.silent:
+                self.rc = (0, 0, 0, 0)  # off the network: it hovers
+            a, b, c, d = self.rc
+            want[:2] = self._world_from_body(b / 100.0 * RC_FULL_SPEED, a / 100.0 * RC_FULL_SPEED)
+            want[2] = c / 100.0 * RC_FULL_SPEED
+            want_yaw = d / 100.0 * RC_FULL_YAW
+        if self.flying:
+            dv = (want - self.vel) * min(1.0, dt / VELOCITY_LAG)
+            lim = MAX_ACCEL * dt
+            n = float(np.linalg.norm(dv))
+            if n > lim:
+                dv *= lim / n
+            self.vel += dv
+            self.yaw_rate += (want_yaw - self.yaw_rate) * min(1.0, dt / VELOCITY_LAG)
+            self.pos += self.vel * dt
+            self.heading -= math.radians(self.yaw_rate) * dt
+            if self.pos[2] < 0.1 and not self.landing and self.motion is None:
+                self.pos[2] = 0.1  # the height controller floors rc descents
+        else:
+            self.vel[:] = 0.0
+            self.yaw_rate = 0.0
+        return done
+
+    def _begin_land(self, command: str | None) -> None:
+        self.landing = True
+        self.rc = (0, 0, 0, 0)
+        self.motion = _Motion(command or "", target=np.array([self.pos[0], self.pos[1], 0.0]), speed=CLIMB_SPEED, kind="land")
+
+    def _touch_down(self) -> None:
+        self.flying = False
+        self.landing = False
+        self.pos[2] = 0.0
+        self.vel[:] = 0.0
+        self.landings += 1
+
+    # -- protocol -----------------------------------------------------------------
+
+    def handle(self, text: str, now: float) -> str | None:
+        """Interpret one command; returns the reply now, or None (no reply / reply when done).
+
+        A motion command returns None and sets :attr:`motion`; :meth:`step`
+        returns its ``ok`` when it ends.
+        """
+        text = text.strip()
+        if not text:
+            return None
+        words = text.split()
+        word = words[0].lower()
+        if not self.sdk_mode:
+            if word == "command":
+                self.sdk_mode = True
+                self.commands.append(text)
+                return "ok"
+            return None  # outside SDK mode a Tello ignores everything
+        self.commands.append(text)
+        if word.endswith("?"):
+            return self._read(word)
+        self.last_command = now
+        try:
+            return self._control(word, words[1:])
+        except (ValueError, IndexError):
+            return "error"
+
+    def _read(self, word: str) -> str:
+        if word not in _READS:
+            return f"unknown command: {word}"
+        if word == "speed?":
+            return f"{self.speed_cm:.1f}"
+        if word == "battery?":
+            return str(int(self.battery))
+        if word == "time?":
+            return f"{int(self.motor_time)}s"
+        if word == "wifi?":
+            return "90"
+        if word == "sdk?":
+            return "20"
+        if word == "sn?":
+            return f"0TQZEMU{self.index:07d}"
+        if word == "height?":
+            return f"{int(round(self.altitude * 10))}dm"
+        if word == "temp?":
+            return "63~65C"
+        if word == "attitude?":
+            return f"pitch:0;roll:0;yaw:{self.state_yaw()};"
+        if word == "baro?":
+            return f"{self.altitude:.3f}"
+        if word == "tof?":
+            return f"{int(round(self.altitude * 1000)) + 100}mm"
+        return "agx:0.00;agy:0.00;agz:-1000.00;"
+
+    def _control(self, word: str, args: list[str]) -> str | None:
+        ints = [int(a) for a in args if not a.startswith("m")] if word in ("go", "speed", "mdirection", "cw", "ccw") or word in _MOVES else []
+        if word == "command":
+            return "ok"
+        if word == "rc":
+            try:
+                vals = [int(a) for a in args]
+            except ValueError:
+                return None
+            if len(vals) != 4 or any(abs(v) > 100 for v in vals):
+                return None  # rc never answers, even when malformed
+            if self.motion is None and not self.landing:
+                self.rc = (vals[0], vals[1], vals[2], vals[3])
+            return None
+        if word == "emergency":
+            self.emergencies += 1
+            self.motion = None
+            self.rc = (0, 0, 0, 0)
+            if self.flying:
+                self._touch_down()
+                self.landings -= 1  # motors cut, not a landing
+            return "ok"
+        if word == "takeoff":
+            if self.flying:
+                return "error"
+            if self.battery <= LOW_BATTERY:
+                return "error"
+            self.flying = True
+            self.takeoffs += 1
+            self.rc = (0, 0, 0, 0)
+            self.motion = _Motion("takeoff", target=np.array([self.pos[0], self.pos[1], TAKEOFF_HEIGHT]), speed=CLIMB_SPEED, kind="takeoff")
+            return None
+        if word == "land":
+            if not self.flying:
+                return "error Motor stop"
+            self._begin_land("land")
+            return None
+        if word == "stop":
+            if self.flying and not self.landing:
+                self.motion = None
+                self.rc = (0, 0, 0, 0)
+            return "ok"
+        if word in _MOVES or word in ("cw", "ccw", "go", "flip"):
+            if not self.flying or self.landing:
+                return "error Motor stop"
+            if self.motion is not None:
+                return "error Not joystick"
+            return self._motion(word, args, ints)
+        if word == "speed":
+            if len(ints) != 1 or not 10 <= ints[0] <= 100:
+                return "error"
+            self.speed_cm = float(ints[0])
+            return "ok"
+        if word == "mon":
+            self.mon = True
+            return "ok"
+        if word == "moff":
+            self.mon = False
+            return "ok"
+        if word == "mdirection":
+            if len(ints) != 1 or ints[0] not in (0, 1, 2):
+                return "error"
+            self.mdirection = ints[0]
+            return "ok"
+        if word == "downvision":
+            if args not in (["0"], ["1"]):
+                return "error"
+            self.downvision = args[0] == "1"
+            return "ok"
+        if word == "streamon":
+            self.streaming = True
+            return "ok"
+        if word == "streamoff":
+            self.streaming = False
+            return "ok"
+        if word == "port":
+            vals = [int(a) for a in args]
+            if len(vals) != 2 or not all(1 <= v <= 65535 for v in vals):
+                return "error"
+            self.state_port_override, self.video_port_override = vals
+            return "ok"
+        if word in ("ap", "wifi"):
+            return "ok" if len(args) == 2 else "error"
+        return f"unknown command: {word}"
+
+    def _motion(self, word: str, args: list[str], ints: list[int]) -> str | None:
+        speed = self.speed_cm / 100.0
+        if word in _MOVES:
+            if len(ints) != 1 or not 20 <= ints[0] <= 500:
+                return "error"
+            f, r, u = (c * ints[0] / 100.0 for c in _MOVES[word])
+            d = self._world_from_body(f, r)
+            target = self.pos + np.array([d[0], d[1], u])
+            self.motion = _Motion(word, target=target, speed=speed)
+        elif word in ("cw", "ccw"):
+            if len(ints) != 1 or not 1 <= ints[0] <= 360:
+                return "error"
+            sign = -1.0 if word == "cw" else 1.0
+            self.motion = _Motion(word, target_heading=self.heading + sign * math.radians(ints[0]))
+        elif word == "flip":
+            if args not in (["l"], ["r"], ["f"], ["b"]) or self.battery < 50:
+                return "error"
+            self.motion = _Motion(word, kind="timed", until=self.last_command + 1.0)
+        else:  # go x y z speed [mN]
+            if len(ints) != 4 or not 10 <= ints[3] <= 100 or any(abs(v) > 500 for v in ints[:3]):
+                return "error"
+            if all(abs(v) < 20 for v in ints[:3]):
+                return "error"
+            x, y, z = (v / 100.0 for v in ints[:3])
+            mid = [a for a in args if a.startswith("m")]
+            if mid:
+                seen = self.detect_pad()
+                if seen is None or f"m{seen[0].id}" != mid[0]:
+                    return "error"
+                pad = seen[0]
+                c, s = math.cos(pad.heading), math.sin(pad.heading)
+                target = np.array([pad.east + x * c - y * s, pad.north + x * s + y * c, z])
+            else:
+                d = self._world_from_body(x, -y)
+                target = self.pos + np.array([d[0], d[1], z])
+            self.motion = _Motion(word, target=target, speed=ints[3] / 100.0)
+        return None
+
+    # -- state line -----------------------------------------------------------------
+
+    def state_yaw(self) -> int:
+        """State ``yaw``: degrees clockwise from the power-on heading."""
+        return _wrap_deg(-math.degrees(self.heading - self.boot_heading))
+
+    def detect_pad(self) -> tuple[Pad, np.ndarray, int] | None:
+        """The pad in view, the drone's (x, y, z) cm in its frame, and yaw to it (deg)."""
+        if not self.mon or self.mdirection == 1 or not 0.3 <= self.altitude <= 3.0:
+            return None
+        best = None
+        for pad in self.pads:
+            d = math.hypot(self.pos[0] - pad.east, self.pos[1] - pad.north)
+            if d <= self.pad_range and (best is None or d < best[0]):
+                best = (d, pad)
+        if best is None:
+            return None
+        pad = best[1]
+        dx, dy = self.pos[0] - pad.east, self.pos[1] - pad.north
+        c, s = math.cos(pad.heading), math.sin(pad.heading)
+        xyz = np.array([dx * c + dy * s, -dx * s + dy * c, self.altitude]) * 100.0
+        return pad, np.round(xyz).astype(int), _wrap_deg(-math.degrees(self.heading - pad.heading))
+
+    def state_line(self) -> str:
+        """The SDK state datagram for the current model state."""
+        if not self.mon:
+            mid, x, y, z, mpry = -2, -200, -200, -200, "0,0,0"
+        else:
+            seen = self.detect_pad()
+            if seen is None:
+                mid, x, y, z, mpry = -1, -100, -100, -100, "-1,-1,-1"
+            else:
+                pad, xyz, yaw = seen
+                mid, x, y, z, mpry = pad.id, int(xyz[0]), int(xyz[1]), int(xyz[2]), f"0,0,{yaw}"
+        b = self.boot_heading
+        fwd = np.array([math.cos(b), math.sin(b)])
+        right = np.array([math.sin(b), -math.cos(b)])
+        vgx = int(round(float(self.vel[:2] @ fwd) * 10))
+        vgy = int(round(float(self.vel[:2] @ right) * 10))
+        vgz = int(round(-self.vel[2] * 10))
+        h = int(round(self.altitude * 100))
+        return (
+            f"mid:{mid};x:{x};y:{y};z:{z};mpry:{mpry};pitch:0;roll:0;yaw:{self.state_yaw()};"
+            f"vgx:{vgx};vgy:{vgy};vgz:{vgz};templ:63;temph:65;tof:{h + 10};h:{h};bat:{int(self.battery)};"
+            f"baro:{100.0 + self.altitude:.2f};time:{int(self.motor_time)};agx:0.00;agy:0.00;agz:-1000.00;\r\n"
+        )
+
+
+class TelloEmulator:
+    """N emulated Tellos on UDP, for tests and ``covphoto sim-tello``.
+
+    Parameters
+    ----------
+    drones : sequence of EmulatedTello
+        The drones.
+    addresses : sequence of (host, port)
+        Where each listens for commands; port 0 picks a free one.
+    state_port, video_port : int
+        Destination ports on the commanding host (SDK: 8890, 11111), until a
+        drone is told otherwise with ``port``.
+    renderer : callable or None
+        ``renderer(east, north, alt, heading) -> (H, W, 3) uint8`` for the
+        downward camera; None disables video.
+    fps : int
+        Video frame rate.
+    physics_rate : float
+        Hz of the flight model.
+    clock : callable
+        Time source, seconds.
+    seed : int
+        Seed of the fault dice.
+    """
+
+    def __init__(
+        self,
+        drones: Sequence[EmulatedTello],
+        addresses: Sequence[tuple[str, int]],
+        state_port: int = 8890,
+        video_port: int = 11111,
+        renderer: Callable[[float, float, float, float], np.ndarray] | None = None,
+        fps: int = 10,
+        physics_rate: float = 50.0,
+        clock: Callable[[], float] = time.monotonic,
+        seed: int = 0,
+    ) -> None:
+        if len(drones) != len(addresses):
+            raise ValueError("one address per drone")
+        self.drones = list(drones)
+        self.clock = clock
+        self.state_port = state_port
+        self.video_port = video_port
+        self.renderer = renderer
+        self.fps = fps
+        self.physics_rate = physics_rate
+        self.rng = np.random.default_rng(seed)
+        self._lock = threading.Lock()
+        self._socks: list[socket.socket] = []
+        self._client: list[str | None] = [None] * len(self.drones)
+        self._pending_reply: list[tuple[str, int] | None] = [None] * len(self.drones)
+        self._encoders: list[object | None] = [None] * len(self.drones)
+        for host, port in addresses:
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
+            s.bind((host, port))
+            s.setblocking(False)
+            self._socks.append(s)
+        for d in self.drones:
+            d.last_command = self.clock()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+
+    @property
+    def addresses(self) -> list[tuple[str, int]]:
+        """(host, port) each drone listens on."""
+        return [s.getsockname() for s in self._socks]
+
+    def start(self) -> TelloEmulator:
+        """Start the I/O and physics threads."""
+        self._threads = [
+            threading.Thread(target=self._io_loop, name="tello-emu-io", daemon=True),
+            threading.Thread(target=self._physics_loop, name="tello-emu-physics", daemon=True),
+        ]
+        for t in self._threads:
+            t.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the threads and close the sockets (idempotent)."""
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        for s in self._socks:
+            s.close()
+
+    def __enter__(self) -> TelloEmulator:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # -- internals --------------------------------------------------------------
+
+    def _reply(self, i: int, text: str, dest: tuple[str, int]) -> None:
+        d = self.drones[i]
+        if d.faults.silent:
+            return
+        if d.faults.drop_reply and self.rng.random() < d.faults.drop_reply:
+            return
+        data = text.encode()
+        if d.faults.garbage_reply and self.rng.random() < d.faults.garbage_reply:
+            data = bytes(self.rng.integers(0, 256, size=6, dtype=np.uint8))
+        try:
+            self._socks[i].sendto(data, dest)
+        except OSError:
+            pass
+
+    def _io_loop(self) -> None:
+        sel = selectors.DefaultSelector()
+        for i, s in enumerate(self._socks):
+            sel.register(s, selectors.EVENT_READ, i)
+        while not self._stop.is_set():
+            for key, _ in sel.select(timeout=0.1):
+                i = key.data
+                try:
+                    data, src = self._socks[i].recvfrom(2048)
+                except OSError:
+                    continue
+                d = self.drones[i]
+                if d.faults.silent:
+                    continue
+                try:
+                    text = data.decode("ascii")
+                except UnicodeDecodeError:
+                    continue
+                with self._lock:
+                    if text.strip().lower() == "command":
+                        self._client[i] = src[0]
+                    reply = d.handle(text, self.clock())
+                    if reply is None and d.motion is not None and d.motion.command and self._pending_reply[i] is None:
+                        self._pending_reply[i] = src
+                if reply is not None:
+                    self._reply(i, reply, src)
+        sel.close()
+
+    def _physics_loop(self) -> None:
+        dt = 1.0 / self.physics_rate
+        next_tick = self.clock()
+        last = next_tick
+        next_state = next_tick
+        next_frame = next_tick
+        while not self._stop.is_set():
+            now = self.clock()
+            with self._lock:
+                for i, d in enumerate(self.drones):
+                    for reply in d.step(now - last, now):
+                        dest = self._pending_reply[i]
+                        self._pending_reply[i] = None
+                        if dest is not None:
+                            self._reply(i, reply, dest)
+                    if d.motion is None:
+                        self._pending_reply[i] = None
+                lines = [(i, d.state_line()) for i, d in enumerate(self.drones)] if now >= next_state else []
+                views = [(i, d.pos.copy(), d.heading, d.downvision) for i, d in enumerate(self.drones) if d.streaming] if now >= next_frame else []
+            last = now
+            for i, line in lines:
+                self._send_state(i, line)
+            if lines:
+                next_state += 1.0 / STATE_RATE
+                if next_state < now:
+                    next_state = now + 1.0 / STATE_RATE
+            if now >= next_frame:
+                next_frame += 1.0 / self.fps
+                if next_frame < now:
+                    next_frame = now + 1.0 / self.fps
+                for i, pos, heading, down in views:
+                    self._send_frame(i, pos, heading, down)
+            next_tick += dt
+            pause = next_tick - self.clock()
+            if pause > 0:
+                time.sleep(pause)
+            else:
+                next_tick = self.clock()
+
+    def _send_state(self, i: int, line: str) -> None:
+        d = self.drones[i]
+        client = self._client[i]
+        if client is None or d.faults.silent:
+            return
+        port = d.state_port_override or self.state_port
+        try:
+            self._socks[i].sendto(line.encode(), (client, port))
+        except OSError:
+            pass
+
+    def _send_frame(self, i: int, pos: np.ndarray, heading: float, down: bool) -> None:
+        from sim.tello_video import H264Encoder, chunks, forward_view
+
+        d = self.drones[i]
+        client = self._client[i]
+        if client is None or d.faults.silent or self.renderer is None:
+            return
+        img = self.renderer(float(pos[0]), float(pos[1]), float(pos[2]), float(heading)) if down else None
+        if img is None:
+            size = self._encoders[i].size if self._encoders[i] is not None else (320, 240)
+            img = forward_view(size, float(pos[2]))
+        if self._encoders[i] is None:
+            self._encoders[i] = H264Encoder((img.shape[1], img.shape[0]), fps=self.fps)
+        enc = self._encoders[i]
+        if (img.shape[1], img.shape[0]) != enc.size:  # type: ignore[attr-defined]
+            import cv2
+
+            img = cv2.resize(img, enc.size)  # type: ignore[attr-defined]
+        data = enc.encode(img)  # type: ignore[attr-defined]
+        port = d.video_port_override or self.video_port
+        for chunk in chunks(data):
+            try:
+                self._socks[i].sendto(chunk, (client, port))
+            except OSError:
+                pass
+
+
+def grid_pads(bounds: tuple[float, float, float, float], nx: int = 2, ny: int = 2) -> list[Pad]:
+    """Pads at the centres of an nx x ny grid over ``bounds``, ids 1, 2, ... (cycling 1..8), heading east."""
+    xmin, ymin, xmax, ymax = bounds
+    pads = []
+    k = 0
+    for j in range(ny):
+        for i in range(nx):
+            pads.append(Pad(k % 8 + 1, xmin + (i + 0.5) * (xmax - xmin) / nx, ymin + (j + 0.5) * (ymax - ymin) / ny, 0.0))
+            k += 1
+    return pads
