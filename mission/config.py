@@ -1,0 +1,452 @@
+"""The mission file: a TOML document, validated on load; every error names the bad field.
+
+A complete example lives in ``mission/examples/mission.toml``.  Sections:
+
+``[mission]``      backend, rate, altitude, per-agent altitude step, timeouts
+``[origin]``       lat / lon / alt of the region frame's (0, 0) (optional)
+``[region]``       ``vertices`` in local metres, or ``lonlat`` vertices, or a
+                   ``geojson`` / ``kml`` polygon file (relative to the mission file)
+``[density]``      ``preset`` or ``floor`` + ``components``
+``[coverage]``     ``radius`` directly, or ``fov_deg`` (with the mission altitude);
+                   ``gain``
+``[safety]``       ``max_speed``, ``min_separation``, ``margin``, ``gamma``
+``[convergence]``  ``speed_threshold``, ``hold_s``, ``timeout_s``
+``[battery]``      ``rtl_below``
+``[[vehicles]]``   ``connect`` URL, ``system_id``, optional ``home_offset`` [x, y]
+                   (region-frame position of the vehicle's local origin; overrides
+                   HOME_POSITION), ``signing_key`` (hex, 32 bytes), ``baud``
+
+Only this module and the CLI read files; everything downstream gets values.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from covphoto.errors import InputError
+from mission.vehicle import GeoPoint
+
+BACKENDS = ("pymavlink", "mavsdk", "tello")
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """One vehicle of the fleet."""
+
+    connect: str
+    system_id: int = 1
+    home_offset: tuple[float, float] | None = None
+    signing_key: bytes | None = None
+    baud: int = 57600
+    name: str = ""
+
+    @property
+    def label(self) -> str:
+        """Name used in logs and JSON (``sysK`` unless given)."""
+        return self.name or f"sys{self.system_id}"
+
+
+@dataclass(frozen=True)
+class MissionConfig:
+    """A validated mission.  Distances in metres, speeds in m/s, times in seconds."""
+
+    vertices: np.ndarray  # (m, 2) region in the region frame
+    density: dict[str, Any]  # GaussianMixture.to_dict() form, or {"preset": name}
+    radius: float
+    altitude: float = 2.5
+    altitude_step: float = 0.0
+    backend: str = "pymavlink"
+    rate_hz: float = 20.0
+    gain: float = 1.0
+    max_speed: float = 0.5
+    min_separation: float = 0.15
+    margin: float = 0.05
+    gamma: float = 0.5
+    speed_threshold: float = 0.02
+    hold_s: float = 2.0
+    converge_timeout_s: float = 120.0
+    step_timeout_s: float = 30.0
+    rtl_below: float = 0.2
+    origin: GeoPoint | None = None
+    vehicles: tuple[VehicleConfig, ...] = ()
+    fov_deg: float | None = None
+    source: str = "<defaults>"
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def with_overrides(self, **kw: Any) -> MissionConfig:
+        """A copy with the given fields replaced (None values are ignored), re-validated."""
+        kw = {k: v for k, v in kw.items() if v is not None}
+        cfg = replace(self, **kw)
+        _check_numbers(cfg)
+        return cfg
+
+    def altitude_of(self, k: int) -> float:
+        """Take-off altitude of the k-th vehicle (paper Remark 2: optional per-agent offset)."""
+        return self.altitude + k * self.altitude_step
+
+
+# -- helpers that name the field ----------------------------------------------------
+
+
+def _num(d: dict, key: str, where: str, default: float | None = None, lo: float | None = None,
+         lo_open: bool = False, hi: float | None = None) -> float | None:
+    if key not in d:
+        return default
+    v = d[key]
+    name = f"{where}.{key}"
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise InputError(f"{name} must be a finite number, got {v!r}")
+    v = float(v)
+    if lo is not None and (v <= lo if lo_open else v < lo):
+        raise InputError(f"{name} must be {'>' if lo_open else '>='} {lo:g}, got {v:g}")
+    if hi is not None and v > hi:
+        raise InputError(f"{name} must be <= {hi:g}, got {v:g}")
+    return v
+
+
+def _table(doc: dict, key: str) -> dict:
+    v = doc.get(key, {})
+    if not isinstance(v, dict):
+        raise InputError(f"[{key}] must be a table")
+    return v
+
+
+def _check_unknown(d: dict, allowed: set[str], where: str) -> None:
+    for k in d:
+        if k not in allowed:
+            raise InputError(f"{where}.{k} is not a known field (known: {', '.join(sorted(allowed))})")
+
+
+def _points(v: Any, name: str) -> np.ndarray:
+    try:
+        arr = np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be a list of [x, y] pairs") from None
+    if arr.ndim != 2 or arr.shape[1] != 2 or len(arr) < 3 or not np.all(np.isfinite(arr)):
+        raise InputError(f"{name} must be a list of at least three finite [x, y] pairs")
+    return arr
+
+
+def load_polygon_file(path: Path, name: str) -> np.ndarray:
+    """(m, 2) lon/lat vertices of the first polygon in a GeoJSON or KML file."""
+    if not path.is_file():
+        raise InputError(f"{name}: no such file {path.name!r}")
+    text = path.read_text(encoding="utf-8")
+    if path.suffix.lower() == ".kml" or text.lstrip().startswith("<"):
+        try:
+            root = ET.fromstring(text)
+        except ET.ParseError as exc:
+            raise InputError(f"{name}: not valid KML ({exc})") from None
+        for el in root.iter():
+            if el.tag.endswith("coordinates") and el.text and el.text.strip():
+                pts = [[float(c) for c in t.split(",")[:2]] for t in el.text.split()]
+                return _points(pts, name)
+        raise InputError(f"{name}: no <coordinates> polygon in the KML file")
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{name}: not valid GeoJSON ({exc.msg})") from None
+
+    def find(obj: Any) -> Any:
+        if isinstance(obj, dict):
+            t = obj.get("type")
+            if t == "Polygon":
+                return obj["coordinates"][0]
+            if t == "MultiPolygon":
+                return obj["coordinates"][0][0]
+            if t == "Feature":
+                return find(obj.get("geometry"))
+            if t == "FeatureCollection":
+                for f in obj.get("features", []):
+                    r = find(f)
+                    if r is not None:
+                        return r
+        return None
+
+    ring = find(doc)
+    if ring is None:
+        raise InputError(f"{name}: no Polygon in the GeoJSON file")
+    return _points([c[:2] for c in ring], name)
+
+
+def lonlat_to_local(lonlat: np.ndarray, origin: GeoPoint) -> np.ndarray:
+    """(m, 2) lon/lat degrees -> (m, 2) region-frame metres about ``origin``."""
+    from mission.frame import geodetic_to_enu
+
+    enu = geodetic_to_enu(lonlat[:, 1], lonlat[:, 0], np.full(len(lonlat), origin.alt), origin)
+    return enu[:, :2]
+
+
+def _check_numbers(cfg: MissionConfig) -> None:
+    checks = [
+        ("mission.rate_hz", cfg.rate_hz, 1.0), ("coverage.radius", cfg.radius, 0.0),
+        ("mission.altitude", cfg.altitude, 0.0), ("safety.max_speed", cfg.max_speed, 0.0),
+        ("coverage.gain", cfg.gain, 0.0), ("convergence.hold_s", cfg.hold_s, -1e-12),
+        ("convergence.timeout_s", cfg.converge_timeout_s, 0.0),
+        ("mission.step_timeout_s", cfg.step_timeout_s, 0.0),
+    ]
+    for name, v, lo in checks:
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > lo):
+            raise InputError(f"{name} must be > {lo:g}, got {v!r}")
+    if cfg.min_separation < 0:
+        raise InputError(f"safety.min_separation must be >= 0, got {cfg.min_separation!r}")
+    if cfg.backend not in BACKENDS:
+        raise InputError(f"mission.backend must be one of {', '.join(BACKENDS)}, got {cfg.backend!r}")
+    ids = [v.system_id for v in cfg.vehicles]
+    links = {}
+    for k, v in enumerate(cfg.vehicles):
+        if v.system_id in links.get(v.connect, set()):
+            raise InputError(f"vehicles[{k}].system_id {v.system_id} appears twice on {v.connect}")
+        links.setdefault(v.connect, set()).add(v.system_id)
+    del ids
+
+
+def parse_mission(doc: dict, base_dir: Path | None = None, source: str = "<mission>") -> MissionConfig:
+    """Validate a parsed TOML document into a :class:`MissionConfig`.
+
+    Raises
+    ------
+    InputError
+        Naming the first bad field (``section.field`` or ``vehicles[k].field``).
+    """
+    _check_unknown(doc, {"mission", "origin", "region", "density", "coverage", "safety", "convergence",
+                         "battery", "vehicles"}, "mission file")
+    base_dir = base_dir or Path(".")
+    m = _table(doc, "mission")
+    _check_unknown(m, {"name", "backend", "rate_hz", "altitude", "altitude_step", "step_timeout_s"}, "mission")
+    backend = m.get("backend", "pymavlink")
+    if backend not in BACKENDS:
+        raise InputError(f"mission.backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    altitude = _num(m, "altitude", "mission", 2.5, lo=0.0, lo_open=True)
+
+    origin = None
+    if "origin" in doc:
+        o = _table(doc, "origin")
+        _check_unknown(o, {"lat", "lon", "alt"}, "origin")
+        for k in ("lat", "lon"):
+            if k not in o:
+                raise InputError(f"origin.{k} is required")
+        origin = GeoPoint(_num(o, "lat", "origin", lo=-90, hi=90), _num(o, "lon", "origin", lo=-180, hi=180),
+                          _num(o, "alt", "origin", 0.0))
+
+    r = _table(doc, "region")
+    _check_unknown(r, {"vertices", "lonlat", "geojson", "kml"}, "region")
+    given = [k for k in ("vertices", "lonlat", "geojson", "kml") if k in r]
+    if len(given) != 1:
+        raise InputError("region needs exactly one of region.vertices, region.lonlat, region.geojson, region.kml")
+    key = given[0]
+    if key == "vertices":
+        vertices = _points(r["vertices"], "region.vertices")
+    else:
+        if key == "lonlat":
+            ll = _points(r["lonlat"], "region.lonlat")
+        else:
+            if not isinstance(r[key], str):
+                raise InputError(f"region.{key} must be a file name")
+            ll = load_polygon_file(base_dir / r[key], f"region.{key}")
+        if np.any(np.abs(ll[:, 1]) > 90) or np.any(np.abs(ll[:, 0]) > 180):
+            raise InputError(f"region.{key} must hold [lon, lat] degrees")
+        if origin is None:
+            origin = GeoPoint(float(ll[0, 1]), float(ll[0, 0]), 0.0)
+        vertices = lonlat_to_local(ll, origin)
+    from covphoto import Region
+
+    try:
+        Region(vertices)
+    except InputError as exc:
+        raise InputError(f"region.{key}: {exc}") from None
+
+    d = _table(doc, "density")
+    _check_unknown(d, {"preset", "floor", "components"}, "density")
+    if "preset" in d and "components" in d:
+        raise InputError("density needs density.preset or density.components, not both")
+    if "components" in d:
+        comps = d["components"]
+        if not isinstance(comps, list) or not comps:
+            raise InputError("density.components must be a non-empty array of tables")
+        for k, c in enumerate(comps):
+            w = f"density.components[{k}]"
+            if not isinstance(c, dict):
+                raise InputError(f"{w} must be a table")
+            _check_unknown(c, {"amplitude", "mean", "sigma"}, w)
+            for f in ("amplitude", "mean", "sigma"):
+                if f not in c:
+                    raise InputError(f"{w}.{f} is required")
+            _num(c, "amplitude", w, lo=0.0)
+            _num(c, "sigma", w, lo=0.0, lo_open=True)
+            mu = c["mean"]
+            if not (isinstance(mu, list) and len(mu) == 2 and all(isinstance(x, (int, float)) for x in mu)):
+                raise InputError(f"{w}.mean must be [x, y]")
+        density = {"floor": _num(d, "floor", "density", 0.0, lo=0.0), "components": comps}
+    else:
+        preset = d.get("preset", "phi1")
+        if not isinstance(preset, str):
+            raise InputError("density.preset must be a string")
+        density = {"preset": preset}
+    _build_density(density, "density")
+
+    cv = _table(doc, "coverage")
+    _check_unknown(cv, {"radius", "fov_deg", "gain"}, "coverage")
+    fov = None
+    if "radius" in cv and "fov_deg" in cv:
+        raise InputError("coverage needs coverage.radius or coverage.fov_deg, not both")
+    if "fov_deg" in cv:
+        fov = _num(cv, "fov_deg", "coverage", lo=0.0, lo_open=True, hi=179.0)
+        radius = altitude * math.tan(math.radians(fov) / 2.0)
+    else:
+        radius = _num(cv, "radius", "coverage", 0.5, lo=0.0, lo_open=True)
+
+    s = _table(doc, "safety")
+    _check_unknown(s, {"max_speed", "min_separation", "margin", "gamma"}, "safety")
+    c = _table(doc, "convergence")
+    _check_unknown(c, {"speed_threshold", "hold_s", "timeout_s"}, "convergence")
+    b = _table(doc, "battery")
+    _check_unknown(b, {"rtl_below"}, "battery")
+
+    vs = doc.get("vehicles", [])
+    if not isinstance(vs, list):
+        raise InputError("vehicles must be an array of tables ([[vehicles]])")
+    vehicles = []
+    for k, v in enumerate(vs):
+        w = f"vehicles[{k}]"
+        if not isinstance(v, dict):
+            raise InputError(f"{w} must be a table")
+        _check_unknown(v, {"connect", "system_id", "home_offset", "signing_key", "baud", "name"}, w)
+        if not isinstance(v.get("connect"), str) or not v["connect"]:
+            raise InputError(f"{w}.connect is required (a URL such as udpin://0.0.0.0:14540)")
+        sid = v.get("system_id", 1)
+        if isinstance(sid, bool) or not isinstance(sid, int) or not 1 <= sid <= 255:
+            raise InputError(f"{w}.system_id must be an integer in 1..255, got {sid!r}")
+        off = v.get("home_offset")
+        if off is not None:
+            if not (isinstance(off, list) and len(off) == 2 and all(isinstance(x, (int, float)) for x in off)):
+                raise InputError(f"{w}.home_offset must be [x, y] metres")
+            off = (float(off[0]), float(off[1]))
+        key_hex = v.get("signing_key")
+        key_bytes = None
+        if key_hex is not None:
+            try:
+                key_bytes = bytes.fromhex(key_hex)
+            except (TypeError, ValueError):
+                raise InputError(f"{w}.signing_key must be hex") from None
+            if len(key_bytes) != 32:
+                raise InputError(f"{w}.signing_key must be 32 bytes (64 hex digits)")
+        baud = v.get("baud", 57600)
+        if isinstance(baud, bool) or not isinstance(baud, int) or baud <= 0:
+            raise InputError(f"{w}.baud must be a positive integer")
+        name = v.get("name", "")
+        if not isinstance(name, str):
+            raise InputError(f"{w}.name must be a string")
+        vehicles.append(VehicleConfig(v["connect"], sid, off, key_bytes, baud, name))
+
+    cfg = MissionConfig(
+        vertices=vertices,
+        density=density,
+        radius=radius,
+        altitude=altitude,
+        altitude_step=_num(m, "altitude_step", "mission", 0.0),
+        backend=backend,
+        rate_hz=_num(m, "rate_hz", "mission", 20.0, lo=1.0, hi=100.0),
+        step_timeout_s=_num(m, "step_timeout_s", "mission", 30.0, lo=0.0, lo_open=True),
+        gain=_num(cv, "gain", "coverage", 1.0, lo=0.0, lo_open=True),
+        max_speed=_num(s, "max_speed", "safety", 0.5, lo=0.0, lo_open=True),
+        min_separation=_num(s, "min_separation", "safety", 0.15, lo=0.0),
+        margin=_num(s, "margin", "safety", 0.05, lo=0.0),
+        gamma=_num(s, "gamma", "safety", 0.5, lo=0.0, lo_open=True, hi=1.0),
+        speed_threshold=_num(c, "speed_threshold", "convergence", 0.02, lo=0.0, lo_open=True),
+        hold_s=_num(c, "hold_s", "convergence", 2.0, lo=0.0),
+        converge_timeout_s=_num(c, "timeout_s", "convergence", 120.0, lo=0.0, lo_open=True),
+        rtl_below=_num(b, "rtl_below", "battery", 0.2, lo=0.0, hi=1.0),
+        origin=origin,
+        vehicles=tuple(vehicles),
+        fov_deg=fov,
+        source=source,
+    )
+    _check_numbers(cfg)
+    return cfg
+
+
+def _build_density(density: dict[str, Any], name: str):  # -> GaussianMixture
+    from covphoto import GaussianMixture
+
+    try:
+        if "preset" in density:
+            return GaussianMixture.preset(density["preset"])
+        return GaussianMixture.from_dict(density)
+    except InputError as exc:
+        raise InputError(f"{name}: {exc}") from None
+    except (KeyError, ValueError, TypeError) as exc:
+        raise InputError(f"{name}: {exc}") from None
+
+
+def load_mission(path: str | Path) -> MissionConfig:
+    """Read and validate a mission TOML file.
+
+    Raises
+    ------
+    InputError
+        If the file is missing, is not TOML, or a field is bad (the message names it).
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"mission file {str(path)!r} does not exist")
+    try:
+        doc = tomllib.loads(p.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"mission file {p.name}: not valid TOML ({exc})") from None
+    return parse_mission(doc, p.parent, source=str(p))
+
+
+def default_mission() -> MissionConfig:
+    """The embedded default: phi1 on the paper's 1.5 m square, r = 0.5 m, no vehicles."""
+    return parse_mission({"region": {"vertices": [[0, 0], [1.5, 0], [1.5, 1.5], [0, 1.5]]},
+                          "density": {"preset": "phi1"}, "coverage": {"radius": 0.5}}, source="<default>")
+
+
+def build_coverage(cfg: MissionConfig):  # -> covphoto.Coverage
+    """The :class:`covphoto.Coverage` of a mission."""
+    from covphoto import Coverage, Region
+
+    return Coverage(Region(cfg.vertices), _build_density(cfg.density, "density"), radius=cfg.radius)
+
+
+def parse_density_arg(value: str) -> dict[str, Any]:
+    """``--density``: a preset name, or a JSON file holding GaussianMixture.to_dict()."""
+    p = Path(value)
+    if p.suffix.lower() == ".json":
+        if not p.is_file():
+            raise InputError(f"--density: no such file {value!r}")
+        try:
+            d = json.loads(p.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as exc:
+            raise InputError(f"--density: not valid JSON ({exc.msg})") from None
+        _build_density(d, "--density")
+        return d
+    d = {"preset": value}
+    _build_density(d, "--density")
+    return d
+
+
+def parse_region_arg(value: str, origin: GeoPoint | None) -> tuple[np.ndarray, GeoPoint | None]:
+    """``--region``: ``xmin,ymin,xmax,ymax`` metres, or a GeoJSON / KML polygon file."""
+    parts = value.split(",")
+    if len(parts) == 4:
+        try:
+            x0, y0, x1, y1 = (float(x) for x in parts)
+        except ValueError:
+            raise InputError("--region must be xmin,ymin,xmax,ymax or a GeoJSON/KML file") from None
+        if not (x1 > x0 and y1 > y0):
+            raise InputError("--region needs xmax > xmin and ymax > ymin")
+        return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]]), origin
+    ll = load_polygon_file(Path(value), "--region")
+    if origin is None:
+        origin = GeoPoint(float(ll[0, 1]), float(ll[0, 0]), 0.0)
+    return lonlat_to_local(ll, origin), origin

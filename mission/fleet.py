@@ -1,0 +1,408 @@
+"""The fleet loop: coverage velocities -> safety filter -> setpoints, at a fixed rate, until convergence.
+
+One :class:`Fleet` flies a list of :class:`~mission.vehicle.Vehicle` through the
+whole mission: connect, tie every vehicle to one region frame, launch (each
+through its :class:`~mission.offboard.Runner`), the control loop, hold,
+synchronized capture, land.  Faults are handled inside the loop:
+
+- heartbeat silent for 3 s: the vehicle is dropped and the others re-cover Q
+  without it, as long as two remain;
+- a vehicle that leaves velocity control on its own is put back once, then held
+  and landed;
+- battery below ``rtl_below``: that vehicle returns to launch;
+- ``stop`` (SIGINT / SIGTERM from the CLI): every vehicle holds, then lands.
+
+The backends stream the latest setpoint from their own threads, so a slow
+controller step never pauses the stream; this loop only updates values.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from mission.clock import Clock, MonotonicClock
+from mission.config import MissionConfig
+from mission.frame import geodetic_to_enu
+from mission.offboard import Runner, Step, Timeouts
+from mission.safety import SafetyLimits, fence_from_vertices, filter_agent, min_pairwise_distance
+from mission.vehicle import CaptureRecord, Phase, Vehicle
+
+log = logging.getLogger("mission")
+
+HEARTBEAT_LOSS_S = 3.0
+AIRBORNE_M = 0.2  # above this altitude a vehicle counts for the separation record
+
+
+def parallel(fn: Callable[[Any], Any], items: Sequence[Any]) -> list[Any]:
+    """Run ``fn(item)`` for every item on its own thread; results in order."""
+    out: list[Any] = [None] * len(items)
+
+    def work(k: int) -> None:
+        out[k] = fn(items[k])
+
+    threads = [threading.Thread(target=work, args=(k,), daemon=True) for k in range(len(items))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return out
+
+
+@dataclass
+class FleetResult:
+    """What a mission did (``covphoto fly --json`` prints :meth:`to_dict`)."""
+
+    final: dict[str, list[float] | None]
+    vehicles: dict[str, dict[str, Any]]
+    captures: list[CaptureRecord]
+    min_separation: float
+    duration_s: float
+    costs: dict[str, float | None]
+    converged: bool
+    reason: str
+    active: list[str]
+    flight_s: float = 0.0
+    cycles: int = 0
+    late_cycles: int = 0
+    max_stream_gap_s: float | None = None
+    origin: dict[str, float] | None = None
+    history: list[tuple[float, dict[str, list[float]]]] = field(default_factory=list, repr=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "final": [self.final[k] for k in self.final],
+            "vehicles": self.vehicles,
+            "captures": [c.to_dict() for c in self.captures],
+            "min_separation": self.min_separation if np.isfinite(self.min_separation) else None,
+            "duration_s": self.duration_s,
+            "flight_s": self.flight_s,
+            "costs": self.costs,
+            "converged": self.converged,
+            "reason": self.reason,
+            "active": self.active,
+            "cycles": self.cycles,
+            "late_cycles": self.late_cycles,
+            "max_stream_gap_s": self.max_stream_gap_s,
+            "origin": self.origin,
+        }
+
+
+class Fleet:
+    """A centralised fleet: one process flies every vehicle.
+
+    Parameters
+    ----------
+    vehicles : sequence of Vehicle
+    config : MissionConfig
+        Region, density, radius, altitude, limits, rates.
+    coverage : covphoto.Coverage
+        The coverage problem (built from ``config`` by :func:`mission.config.build_coverage`).
+    clock : Clock, optional
+    stop : threading.Event, optional
+        Set it (from a signal handler) to hold and land everyone.
+    timeouts : Timeouts, optional
+    controller : callable, optional
+        ``controller(P) -> U`` nominal velocities; default the paper controller
+        ``coverage.control(P, gain, max_speed)``.
+    """
+
+    def __init__(
+        self,
+        vehicles: Sequence[Vehicle],
+        config: MissionConfig,
+        coverage: Any,
+        *,
+        clock: Clock | None = None,
+        stop: threading.Event | None = None,
+        timeouts: Timeouts | None = None,
+        controller: Callable[[np.ndarray], np.ndarray] | None = None,
+        on_cycle: Callable[[dict[str, Any]], None] | None = None,
+    ) -> None:
+        self.config = config
+        self.coverage = coverage
+        self.clock = clock or MonotonicClock()
+        self.stop = stop or threading.Event()
+        self.timeouts = timeouts or Timeouts(takeoff=config.step_timeout_s + 10, offboard=config.step_timeout_s / 2)
+        self.runners = [Runner(v, config.altitude_of(k), self.timeouts, self.clock) for k, v in enumerate(vehicles)]
+        self.controller = controller or (lambda P: coverage.control(P, gain=config.gain, max_speed=config.max_speed))
+        self.on_cycle = on_cycle
+        self.min_separation = float("inf")
+        self._busy: dict[str, threading.Thread] = {}
+        self._monitor_stop = threading.Event()
+        self._last_pos: dict[str, np.ndarray] = {}
+        self.limits = SafetyLimits(
+            dt=1.0 / config.rate_hz, max_speed=config.max_speed,
+            min_separation=config.min_separation + config.margin,
+            fence=fence_from_vertices(config.vertices), gamma=config.gamma,
+        )
+
+    # -- helpers ------------------------------------------------------------------------
+
+    def _background(self, r: Runner, fn: Callable[[], Any]) -> None:
+        th = threading.Thread(target=fn, name=f"{r.name} action", daemon=True)
+        self._busy[r.name] = th
+        th.start()
+
+    def _is_busy(self, r: Runner) -> bool:
+        th = self._busy.get(r.name)
+        return th is not None and th.is_alive()
+
+    def _monitor(self) -> None:
+        """Record the smallest pairwise distance among airborne, not-dropped vehicles, at 20 Hz."""
+        while not self._monitor_stop.is_set():
+            pts = []
+            for r in self.runners:
+                if r.step in (Step.DROPPED, Step.IDLE, Step.CONNECTING):
+                    continue
+                s = r.vehicle.state()
+                if s.position_valid and s.connected:
+                    self._last_pos[r.name] = s.position
+                    if s.altitude > AIRBORNE_M:
+                        pts.append(s.position)
+            if len(pts) >= 2:
+                self.min_separation = min(self.min_separation, min_pairwise_distance(np.array(pts)))
+            self._monitor_stop.wait(0.05)
+
+    # -- the mission ----------------------------------------------------------------------
+
+    def run(self) -> FleetResult:
+        """Fly the whole mission and return what happened (never raises for a vehicle fault)."""
+        t0 = self.clock.now()
+        cfg = self.config
+        log.info("mission: %d vehicles, r = %.3f m, altitude %.2f m, %g Hz, d_min %.3f m (+%.3f margin)",
+                 len(self.runners), cfg.radius, cfg.altitude, cfg.rate_hz, cfg.min_separation, cfg.margin)
+        parallel(lambda r: r.connect(), self.runners)
+        ok = [r for r in self.runners if r.step != Step.FAILED]
+        origin = cfg.origin
+        if origin is None and ok:
+            origin = ok[0].vehicle.state().home
+        if origin is not None:
+            for r in self.runners:
+                r.vehicle.set_origin(origin)
+            log.info("mission: region frame origin lat %.7f lon %.7f alt %.2f", origin.lat, origin.lon, origin.alt)
+
+        monitor = threading.Thread(target=self._monitor, name="separation monitor", daemon=True)
+        monitor.start()
+        reason = "interrupted"
+        converged = False
+        cycles = late = 0
+        flight_s = 0.0
+        history: list[tuple[float, dict[str, list[float]]]] = []
+        final: dict[str, list[float] | None] = {}
+        held_names: list[str] = []
+        try:
+            if len(ok) < 2:
+                reason = f"only {len(ok)} vehicle(s) connected"
+                log.error("mission: %s, not flying", reason)
+            elif not self.stop.is_set():
+                parallel(lambda r: r.launch(), ok)
+                flying = [r for r in self.runners if r.step == Step.FLYING]
+                if self.stop.is_set():
+                    reason = "interrupted"
+                elif len(flying) < 2:
+                    reason = f"only {len(flying)} vehicle(s) reached velocity control"
+                    log.error("mission: %s", reason)
+                else:
+                    tf = self.clock.now()
+                    converged, reason, cycles, late, history = self._control_loop()
+                    flight_s = self.clock.now() - tf
+            # hold everyone who is still under control, then capture if we converged
+            for r in self.runners:
+                th = self._busy.get(r.name)
+                if th is not None:
+                    th.join(timeout=self.timeouts.offboard + 5)
+            holders = [r for r in self.runners if r.step in (Step.FLYING, Step.STARTING_OFFBOARD)]
+            held = parallel(lambda r: r.hold(), holders)
+            held_names = [r.name for r, h in zip(holders, held) if h]
+            for r, h in zip(holders, held):
+                s = r.vehicle.state()
+                final[r.name] = None if s.position is None else [float(x) for x in s.position]
+            if converged and not self.stop.is_set():
+                self._capture([r for r, h in zip(holders, held) if h])
+        finally:
+            # land everyone airborne, whatever happened above
+            landers = [r for r in self.runners
+                       if r.step in (Step.FLYING, Step.HOLDING, Step.STARTING_OFFBOARD, Step.LANDING)
+                       or (r.step == Step.DROPPED and r.vehicle.state().connected)]
+            log.info("mission: landing %d vehicle(s)", len(landers))
+            parallel(lambda r: r.land(), landers)
+            for r in self.runners:
+                th = self._busy.get(r.name)
+                if th is not None:
+                    th.join(timeout=self.timeouts.land + self.timeouts.disarm)
+            self._monitor_stop.set()
+            monitor.join(timeout=1.0)
+
+        for r in self.runners:
+            if r.name not in final:
+                p = self._last_pos.get(r.name)
+                final[r.name] = None if p is None else [float(x) for x in p]
+        active_names = held_names
+        costs: dict[str, float | None] = {"H_h": None, "H_g": None, "upper": None}
+        if len(active_names) >= 2:
+            ev = self.coverage.evaluate(np.array([final[n] for n in active_names]))
+            costs = {"H_h": float(ev.H_h), "H_g": float(ev.H_g), "upper": float(ev.upper)}
+        captures = [c for r in self.runners for c in r.vehicle.captures()]
+        gaps = [g for g in (self._stream_gap(r.vehicle) for r in self.runners) if g is not None]
+        result = FleetResult(
+            final=final,
+            vehicles={r.name: self._vehicle_summary(r) for r in self.runners},
+            captures=captures,
+            min_separation=self.min_separation,
+            duration_s=self.clock.now() - t0,
+            flight_s=flight_s,
+            costs=costs,
+            converged=converged,
+            reason=reason,
+            active=active_names,
+            cycles=cycles,
+            late_cycles=late,
+            max_stream_gap_s=max(gaps) if gaps else None,
+            origin=None if origin is None else {"lat": origin.lat, "lon": origin.lon, "alt": origin.alt},
+            history=history,
+        )
+        log.info("mission: done in %.1f s (%s); H_h %s, min separation %.3f m, %d captures",
+                 result.duration_s, reason, costs["H_h"], self.min_separation, len(captures))
+        return result
+
+    def _runner(self, name: str) -> Runner:
+        return next(r for r in self.runners if r.name == name)
+
+    @staticmethod
+    def _stream_gap(v: Vehicle) -> float | None:
+        """Largest gap between two consecutive setpoints the backend sent (if it records them)."""
+        times = getattr(v, "stream_times", None)
+        if not times or len(times) < 2:
+            return None
+        t = np.array(times)
+        d = np.diff(t)
+        # only gaps inside one stream (a stream stops between hold and the next start)
+        d = d[d < 2.0]
+        return float(d.max()) if len(d) else None
+
+    def _vehicle_summary(self, r: Runner) -> dict[str, Any]:
+        s = r.vehicle.state()
+        return {
+            "step": r.step.value, "mode": s.mode, "phase": s.phase.value, "armed": s.armed, "landed": s.landed,
+            "connected": s.connected, "battery": s.battery,
+            "position": None if s.position is None else [float(x) for x in s.position],
+            "altitude": s.altitude, "error": r.error, "events": r.events,
+        }
+
+    def _control_loop(self) -> tuple[bool, str, int, int, list]:
+        cfg = self.config
+        period = 1.0 / cfg.rate_hz
+        start = self.clock.now()
+        next_t = start
+        still_since: float | None = None
+        next_report = start
+        cycles = late = 0
+        history: list[tuple[float, dict[str, list[float]]]] = []
+        log.info("mission: flying (gain %g, max speed %g m/s)", cfg.gain, cfg.max_speed)
+        while True:
+            now = self.clock.now()
+            if self.stop.is_set():
+                log.warning("mission: stop requested: holding and landing everyone")
+                return False, "interrupted", cycles, late, history
+            if now - start > cfg.converge_timeout_s:
+                log.warning("mission: not converged within %g s: capturing where we are", cfg.converge_timeout_s)
+                return True, "timeout", cycles, late, history
+            states = {r.name: r.vehicle.state() for r in self.runners}
+            for r in self.runners:
+                if r.step != Step.FLYING or self._is_busy(r):
+                    continue
+                s = states[r.name]
+                if s.heartbeat_age > HEARTBEAT_LOSS_S:
+                    r.vehicle.set_velocity(np.zeros(2))
+                    r.drop(f"no heartbeat for {s.heartbeat_age:.1f} s")
+                    log.warning("mission: %s dropped; the others re-cover Q", r.name)
+                    still_since = None
+                elif s.battery is not None and s.battery < cfg.rtl_below:
+                    log.warning("mission: %s battery %.0f %%: returning to launch", r.name, 100 * s.battery)
+                    self._background(r, r.return_home)
+                    r.step = Step.RETURNING
+                    still_since = None
+                elif s.phase != Phase.VELOCITY and s.mode != "OFFBOARD":
+                    log.warning("mission: %s left velocity control (mode %s)", r.name, s.mode)
+                    self._background(r, r.restart_velocity_control)
+                    still_since = None
+            active = [r for r in self.runners if r.step == Step.FLYING and not self._is_busy(r)
+                      and states[r.name].position_valid]
+            if len(active) < 2:
+                return False, f"only {len(active)} vehicle(s) left under control", cycles, late, history
+            P = np.array([states[r.name].position for r in active])
+            obstacles = [states[r.name].position for r in self.runners
+                         if r not in active and r.step not in (Step.DROPPED, Step.DONE, Step.FAILED, Step.IDLE)
+                         and states[r.name].position_valid and states[r.name].connected
+                         and (states[r.name].altitude or 0.0) > AIRBORNE_M]
+            U_nom = np.asarray(self.controller(P), dtype=float)
+            U = np.empty_like(U_nom)
+            for i, r in enumerate(active):
+                others = np.vstack([np.delete(P, i, axis=0)] + ([np.array(obstacles)] if obstacles else []))
+                U[i] = filter_agent(P[i], U_nom[i], others, self.limits)
+                r.vehicle.set_velocity(U[i])
+            cycles += 1
+            speed = float(np.linalg.norm(U, axis=1).max())
+            now = self.clock.now()
+            if speed < cfg.speed_threshold:
+                still_since = now if still_since is None else still_since
+                if now - still_since >= cfg.hold_s:
+                    log.info("mission: converged (speeds < %g m/s for %g s) after %.1f s",
+                             cfg.speed_threshold, cfg.hold_s, now - start)
+                    return True, "converged", cycles, late, history
+            else:
+                still_since = None
+            if now >= next_report:
+                next_report = now + 1.0
+                history.append((now - start, {r.name: P[i].tolist() for i, r in enumerate(active)}))
+                ev = self.coverage.evaluate(P)
+                line = " ".join(f"{r.name}:{states[r.name].mode}" for r in self.runners)
+                log.info("mission: t=%5.1f s  H_h %.5f  H_g %.5f  max speed %.3f m/s  min sep %.3f m  [%s]",
+                         now - start, ev.H_h, ev.H_g, speed, self.min_separation, line)
+                if self.on_cycle is not None:
+                    self.on_cycle({"t": now - start, "H_h": ev.H_h, "H_g": ev.H_g, "positions": P,
+                                   "names": [r.name for r in active], "speed": speed})
+            next_t += period
+            delay = next_t - self.clock.now()
+            if delay < 0:
+                late += 1
+                if delay < -period:
+                    next_t = self.clock.now()
+                continue
+            self.clock.sleep(delay)
+
+    def _capture(self, runners: list[Runner], wait_s: float = 5.0) -> None:
+        """Trigger every camera in the same cycle, collect, retry the missing ones once."""
+        if not runners:
+            return
+        before = {r.name: len(r.vehicle.captures()) for r in runners}
+        log.info("mission: capturing on %d vehicles at once", len(runners))
+        for r in runners:
+            r.vehicle.trigger_capture()
+        for attempt in (1, 2):
+            deadline = self.clock.now() + wait_s
+            while self.clock.now() < deadline:
+                missing = [r for r in runners if len(r.vehicle.captures()) <= before[r.name]]
+                if not missing:
+                    log.info("mission: all %d captures reported", len(runners))
+                    return
+                self.clock.sleep(0.05)
+            missing = [r for r in runners if len(r.vehicle.captures()) <= before[r.name]]
+            if attempt == 1:
+                log.warning("mission: no capture from %s: retrying once", ", ".join(r.name for r in missing))
+                for r in missing:
+                    r.vehicle.trigger_capture()
+            else:
+                log.error("mission: still no capture from %s", ", ".join(r.name for r in missing))
+
+
+def region_positions_from_global(lat: float, lon: float, alt: float, origin: Any) -> np.ndarray:
+    """Region-frame (x, y) of a GLOBAL_POSITION_INT fix (for neighbours heard on a shared network)."""
+    e, n, _ = geodetic_to_enu(lat, lon, alt, origin)
+    return np.array([float(e), float(n)])

@@ -1,0 +1,473 @@
+"""A PX4 vehicle over pymavlink: the :class:`~mission.vehicle.Vehicle` interface on a :class:`MavLink`.
+
+Telemetry arrives on the link's reader thread and is folded into a snapshot;
+commands are COMMAND_LONG with PX4's / MAVSDK's retry rule (resend every 0.5 s
+until a COMMAND_ACK, IN_PROGRESS extends the wait); velocity setpoints are
+SET_POSITION_TARGET_LOCAL_NED, velocity only (type_mask 0x0DC7, LOCAL_NED),
+resent by a stream thread at ``stream_rate_hz`` from the latest value.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import threading
+import time
+
+import numpy as np
+
+from mission.clock import Clock, MonotonicClock, wait_until
+from mission.frame import local_origin_offset, ned_to_region
+from mission.link import MavLink
+from mission.vehicle import (
+    CaptureRecord,
+    CommandDenied,
+    GeoPoint,
+    Phase,
+    Vehicle,
+    VehicleError,
+    VehicleState,
+    VehicleTimeout,
+)
+
+log = logging.getLogger(__name__)
+
+# PX4 main / sub modes (custom_mode = main << 16 | sub << 24)
+MAIN = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED", 8: "RATTITUDE"}
+AUTO_SUB = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND", 8: "FOLLOW_TARGET", 9: "PRECLAND"}
+MODE_LOITER = (4, 3)
+MODE_OFFBOARD = (6, 0)
+
+VELOCITY_ONLY = 0x0DC7  # ignore position, acceleration, force, yaw, yaw rate
+MAV_FRAME_LOCAL_NED = 1
+CAMERA_COMPONENT = 100
+AUTOPILOT_COMPONENT = 1
+
+_RESULTS = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED",
+            5: "IN_PROGRESS", 6: "CANCELLED"}
+
+
+def px4_mode_name(custom_mode: int) -> str:
+    """PX4 mode name (``"OFFBOARD"``, ``"AUTO.LOITER"``, ...) from HEARTBEAT.custom_mode."""
+    main = (custom_mode >> 16) & 0xFF
+    sub = (custom_mode >> 24) & 0xFF
+    name = MAIN.get(main, f"MODE{main}")
+    if main == 4:
+        name += "." + AUTO_SUB.get(sub, str(sub))
+    return name
+
+
+def phase_of(mode: str, armed: bool, landed_state: int | None) -> Phase:
+    """Backend-neutral phase from the PX4 mode and EXTENDED_SYS_STATE.landed_state."""
+    on_ground = landed_state == 1 or (landed_state is None and not armed)
+    if mode == "AUTO.LAND" and not on_ground:
+        return Phase.LANDING
+    if mode == "AUTO.RTL" and not on_ground:
+        return Phase.RETURNING
+    if on_ground:
+        return Phase.ON_GROUND
+    if mode == "AUTO.TAKEOFF" or landed_state == 3:
+        return Phase.TAKING_OFF
+    if landed_state == 4:
+        return Phase.LANDING
+    if mode == "OFFBOARD":
+        return Phase.VELOCITY
+    if mode in ("AUTO.LOITER", "POSCTL"):
+        return Phase.HOLDING
+    return Phase.IN_AIR
+
+
+class MavlinkVehicle(Vehicle):
+    """A PX4 vehicle (one system id) on a possibly shared :class:`MavLink`.
+
+    Parameters
+    ----------
+    link : MavLink
+        The link the vehicle is heard on.
+    system_id : int
+        Its MAVLink system id (PX4 SITL instance i has i + 1).
+    name : str, optional
+        Label (default ``sysK``).
+    origin : GeoPoint, optional
+        Fleet origin of the region frame; until set, the vehicle's own home is
+        used, so that its position is already valid for a fleet that takes its
+        origin from the first vehicle's home.
+    home_offset : tuple of float, optional
+        Configured region-frame (x, y) of the vehicle's local NED origin; used
+        instead of HOME_POSITION (indoor flight, no GPS).
+    clock : Clock, optional
+    stream_rate_hz : float
+        Setpoint resend rate (PX4 needs > 2 Hz; 20 Hz as MAVSDK).
+    heartbeat_timeout : float
+        Watchdog: the link counts as lost after this many seconds without heartbeat.
+    """
+
+    def __init__(
+        self,
+        link: MavLink,
+        system_id: int,
+        *,
+        name: str | None = None,
+        origin: GeoPoint | None = None,
+        home_offset: tuple[float, float] | None = None,
+        clock: Clock | None = None,
+        stream_rate_hz: float = 20.0,
+        heartbeat_timeout: float = 3.0,
+    ) -> None:
+        self.link = link
+        self.system_id = system_id
+        self._name = name or f"sys{system_id}"
+        self.origin = origin
+        self.home_offset = home_offset
+        self.clock = clock or MonotonicClock()
+        self.stream_rate_hz = stream_rate_hz
+        self.heartbeat_timeout = heartbeat_timeout
+        self._lock = threading.Lock()
+        self._acks: dict[int, tuple[int, float]] = {}
+        self._ack_cv = threading.Condition(self._lock)
+        self._last_hb: float | None = None
+        self._armed = False
+        self._mode = "UNKNOWN"
+        self._landed_state: int | None = None
+        self._local: tuple[float, float, float, float, float] | None = None  # x y z vx vy (NED)
+        self._global: tuple[float, float, float, float] | None = None  # lat lon alt rel_alt
+        self._home: GeoPoint | None = None
+        self._home_local: tuple[float, float, float] | None = None
+        self._battery: float | None = None
+        self._texts: collections.deque[str] = collections.deque(maxlen=20)
+        self._captures: dict[int, CaptureRecord] = {}
+        self._params: dict[str, float] = {}
+        self._param_cv = threading.Condition(self._lock)
+        self._setpoint = np.zeros(2)
+        self._stream_on = threading.Event()
+        self._closed = threading.Event()
+        self.stream_times: collections.deque[float] = collections.deque(maxlen=100000)
+        self._stream_thread: threading.Thread | None = None
+        self._capture_seq = 0
+        self._boot = time.monotonic()
+        link.subscribe(system_id, self._on_message)
+
+    @property
+    def name(self) -> str:
+        return self._name
+
+    # -- telemetry -------------------------------------------------------------------
+
+    def _on_message(self, msg) -> None:
+        t = msg.get_type()
+        comp = msg.get_srcComponent()
+        now = self.clock.now()
+        with self._lock:
+            if t == "HEARTBEAT":
+                if comp != AUTOPILOT_COMPONENT and msg.autopilot == 8:  # MAV_AUTOPILOT_INVALID: camera, gimbal
+                    return
+                self._last_hb = now
+                self._armed = bool(msg.base_mode & 128)
+                self._mode = px4_mode_name(msg.custom_mode) if msg.base_mode & 1 else "UNKNOWN"
+            elif t == "LOCAL_POSITION_NED":
+                self._local = (msg.x, msg.y, msg.z, msg.vx, msg.vy)
+            elif t == "GLOBAL_POSITION_INT":
+                self._global = (msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, msg.relative_alt * 1e-3)
+            elif t == "HOME_POSITION":
+                self._home = GeoPoint(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+                self._home_local = (msg.x, msg.y, msg.z)
+            elif t == "SYS_STATUS":
+                self._battery = None if msg.battery_remaining < 0 else msg.battery_remaining / 100.0
+            elif t == "EXTENDED_SYS_STATE":
+                self._landed_state = msg.landed_state or None
+            elif t == "COMMAND_ACK":
+                self._acks[msg.command] = (msg.result, now)
+                self._ack_cv.notify_all()
+            elif t == "PARAM_VALUE":
+                pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
+                self._params[pid.rstrip("\x00")] = msg.param_value
+                self._param_cv.notify_all()
+            elif t == "STATUSTEXT":
+                text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+                self._texts.append(text.rstrip("\x00"))
+                log.info("%s: autopilot says %r", self._name, text)
+            elif t == "CAMERA_IMAGE_CAPTURED":
+                self._captures[msg.image_index] = self._capture_record(msg)
+
+    def _capture_record(self, msg) -> CaptureRecord:
+        geo = GeoPoint(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
+        pos = None
+        if self.origin is not None or self._home is not None:
+            from mission.frame import geodetic_to_enu
+
+            e, n, _ = geodetic_to_enu(geo.lat, geo.lon, geo.alt, self.origin or self._home)
+            pos = (float(e), float(n))
+        url = msg.file_url if isinstance(msg.file_url, str) else msg.file_url.decode(errors="replace")
+        return CaptureRecord(
+            vehicle=self._name, index=int(msg.image_index), ok=msg.capture_result == 1,
+            time=msg.time_utc * 1e-6 if msg.time_utc else time.time(), geo=geo,
+            relative_alt=msg.relative_alt * 1e-3, position=pos,
+            quaternion=tuple(float(q) for q in msg.q), file_url=url.rstrip("\x00"),
+        )
+
+    def _offset(self) -> np.ndarray | None:
+        """Region-frame (e, n, u) of the local NED origin, or None if not known yet."""
+        if self.home_offset is not None:
+            return np.array([self.home_offset[0], self.home_offset[1], 0.0])
+        if self._home is None or self._home_local is None:
+            return None
+        return local_origin_offset(self._home, self._home_local, self.origin or self._home)
+
+    def state(self) -> VehicleState:
+        now = self.clock.now()
+        with self._lock:
+            age = float("inf") if self._last_hb is None else now - self._last_hb
+            pos = alt = vel = None
+            off = self._offset()
+            if self._local is not None and off is not None:
+                x, y, z, vx, vy = self._local
+                e, n, u = ned_to_region(x, y, z)
+                pos = np.array([e + off[0], n + off[1]])
+                alt = u - (0.0 if self._home_local is None else -self._home_local[2])
+                vel = np.array([vy, vx])
+            return VehicleState(
+                name=self._name, connected=age <= self.heartbeat_timeout, heartbeat_age=age,
+                armed=self._armed, mode=self._mode, phase=phase_of(self._mode, self._armed, self._landed_state),
+                landed=self._landed_state == 1 if self._landed_state is not None else not self._armed,
+                position=pos, altitude=alt, velocity=vel, battery=self._battery, home=self._home,
+                time=now, messages=tuple(self._texts),
+            )
+
+    def _request_message(self, msg_id: int) -> None:
+        self._send_command(512, msg_id)  # MAV_CMD_REQUEST_MESSAGE
+
+    def connect(self, timeout: float) -> None:
+        log.info("%s: waiting for heartbeat on %s", self._name, self.link.url)
+        if not wait_until(self.clock, lambda: self.state().connected, timeout):
+            raise VehicleTimeout(f"{self._name}: no heartbeat within {timeout:g} s")
+        log.info("%s: heartbeat (%s), waiting for a valid position", self._name, self.state().mode)
+        deadline = self.clock.now() + timeout
+        next_req = self.clock.now()
+        while not self.state().position_valid:
+            if self.clock.now() >= deadline:
+                raise VehicleTimeout(f"{self._name}: no valid position (LOCAL_POSITION_NED + HOME_POSITION) "
+                                     f"within {timeout:g} s")
+            if self._home is None and self.home_offset is None and self.clock.now() >= next_req:
+                self._request_message(242)  # HOME_POSITION
+                next_req = self.clock.now() + 1.0
+            self.clock.sleep(0.05)
+        log.info("%s: position valid at %s", self._name, np.round(self.state().position, 3).tolist())
+
+    # -- commands -----------------------------------------------------------------------
+
+    def _send_command(self, command: int, p1: float = 0, p2: float = 0, p3: float = 0, p4: float = 0,
+                      p5: float = 0, p6: float = 0, p7: float = 0, component: int = AUTOPILOT_COMPONENT,
+                      confirmation: int = 0) -> None:
+        self.link.send(self.link.mav.command_long_encode(
+            self.system_id, component, command, confirmation, p1, p2, p3, p4, p5, p6, p7))
+
+    def command(self, command: int, *params: float, component: int = AUTOPILOT_COMPONENT,
+                timeout: float = 3.0, resend: float = 0.5) -> None:
+        """Send COMMAND_LONG and wait for its COMMAND_ACK (resend every ``resend`` s).
+
+        Raises
+        ------
+        CommandDenied
+            On any result other than ACCEPTED.
+        VehicleTimeout
+            Without an acknowledgement within ``timeout``.
+        """
+        p = list(params) + [0.0] * (7 - len(params))
+        with self._lock:
+            self._acks.pop(command, None)
+        start = self.clock.now()
+        deadline = start + timeout
+        confirmation = 0
+        while True:
+            self._send_command(command, *p, component=component, confirmation=confirmation)
+            resend_at = self.clock.now() + resend
+            while True:
+                with self._lock:
+                    ack = self._acks.pop(command, None)
+                if ack is not None:
+                    result = ack[0]
+                    if result == 0:
+                        return
+                    if result == 5:  # IN_PROGRESS: keep waiting, do not resend
+                        resend_at = deadline
+                        continue
+                    raise CommandDenied(f"{self._name}: command {command} {_RESULTS.get(result, result)}")
+                now = self.clock.now()
+                if now >= deadline:
+                    raise VehicleTimeout(f"{self._name}: command {command} not acknowledged in {timeout:g} s")
+                if now >= resend_at:
+                    break
+                self.clock.sleep(0.01)
+            confirmation = min(confirmation + 1, 255)
+
+    def set_mode(self, mode: tuple[int, int], timeout: float) -> None:
+        """DO_SET_MODE to a PX4 (main, sub) mode and wait until the heartbeat shows it."""
+        want = px4_mode_name(mode[0] << 16 | mode[1] << 24)
+        base = 1 | (128 if self.state().armed else 0)
+        self.command(176, base, mode[0], mode[1], timeout=min(timeout, 3.0))
+        if not wait_until(self.clock, lambda: self.state().mode == want, timeout):
+            raise VehicleTimeout(f"{self._name}: mode {want} not reached (still {self.state().mode})")
+
+    def set_param(self, name: str, value: float, timeout: float = 3.0) -> None:
+        """PARAM_SET (REAL32) and wait for the PARAM_VALUE echo."""
+        deadline = self.clock.now() + timeout
+        while self.clock.now() < deadline:
+            with self._lock:
+                self._params.pop(name, None)
+            self.link.send(self.link.mav.param_set_encode(self.system_id, AUTOPILOT_COMPONENT,
+                                                          name.encode(), float(value), 9))
+            if wait_until(self.clock, lambda: name in self._params, min(0.5, deadline - self.clock.now())):
+                got = self._params[name]
+                if abs(got - value) > 1e-3 * max(1.0, abs(value)):
+                    raise CommandDenied(f"{self._name}: parameter {name} is {got}, asked {value}")
+                return
+        raise VehicleTimeout(f"{self._name}: parameter {name} not confirmed in {timeout:g} s")
+
+    def arm(self, timeout: float) -> None:
+        self.command(400, 1.0, timeout=min(timeout, 3.0))
+        if not wait_until(self.clock, lambda: self.state().armed, timeout):
+            raise VehicleTimeout(f"{self._name}: not armed after {timeout:g} s")
+
+    def disarm(self, timeout: float) -> None:
+        """Disarm (only on the ground)."""
+        self.command(400, 0.0, timeout=min(timeout, 3.0))
+
+    def takeoff(self, altitude: float, timeout: float) -> None:
+        self.set_param("MIS_TAKEOFF_ALT", altitude)
+        nan = math.nan
+        self.command(22, nan, 0, 0, nan, nan, nan, nan, timeout=min(timeout, 3.0))
+        if not wait_until(self.clock, lambda: (self.state().altitude or 0.0) >= altitude - 0.1
+                          and self.state().phase in (Phase.HOLDING, Phase.IN_AIR, Phase.VELOCITY), timeout):
+            s = self.state()
+            raise VehicleTimeout(f"{self._name}: take-off to {altitude:g} m not done in {timeout:g} s "
+                                 f"(altitude {s.altitude}, mode {s.mode})")
+
+    # -- velocity control -----------------------------------------------------------------
+
+    def _stream(self) -> None:
+        period = 1.0 / self.stream_rate_hz
+        next_t = time.monotonic()
+        while self._stream_on.is_set() and not self._closed.is_set():
+            with self._lock:
+                ve, vn = self._setpoint
+            ms = int((time.monotonic() - self._boot) * 1000) & 0xFFFFFFFF
+            self.link.send(self.link.mav.set_position_target_local_ned_encode(
+                ms, self.system_id, AUTOPILOT_COMPONENT, MAV_FRAME_LOCAL_NED, VELOCITY_ONLY,
+                0, 0, 0, float(vn), float(ve), 0.0, 0, 0, 0, 0, 0))
+            self.stream_times.append(time.monotonic())
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay < -period:  # we fell behind (CPU starved): do not burst, restart the grid
+                next_t = time.monotonic()
+                delay = 0.0
+            if delay > 0:
+                time.sleep(delay)
+
+    def _start_stream(self) -> None:
+        if self._stream_on.is_set():
+            return
+        self._stream_on.set()
+        self._stream_thread = threading.Thread(target=self._stream, name=f"setpoints {self._name}", daemon=True)
+        self._stream_thread.start()
+
+    def _stop_stream(self) -> None:
+        self._stream_on.clear()
+        th = self._stream_thread
+        if th is not None and th is not threading.current_thread():
+            th.join(timeout=1.0)
+        self._stream_thread = None
+
+    @property
+    def streaming(self) -> bool:
+        """True while the setpoint stream thread runs."""
+        return self._stream_on.is_set()
+
+    def set_velocity(self, velocity: np.ndarray) -> None:
+        v = np.asarray(velocity, dtype=float).reshape(2)
+        if not np.all(np.isfinite(v)):
+            v = np.zeros(2)
+        with self._lock:
+            self._setpoint = v
+
+    def start_velocity_control(self, timeout: float) -> None:
+        self.set_velocity(np.zeros(2))
+        self._start_stream()
+        # PX4 accepts OFFBOARD only after > 1 s of setpoints at > 2 Hz
+        self.clock.sleep(1.2)
+        deadline = self.clock.now() + timeout
+        attempt = 0
+        while True:
+            attempt += 1
+            try:
+                self.set_mode(MODE_OFFBOARD, timeout=max(0.5, min(3.0, deadline - self.clock.now())))
+                return
+            except CommandDenied as exc:
+                if self.clock.now() >= deadline:
+                    self._abort_velocity(f"OFFBOARD denied {attempt} times ({exc})")
+                log.info("%s: OFFBOARD denied (attempt %d), retrying", self._name, attempt)
+                self.clock.sleep(0.5)
+            except VehicleTimeout as exc:
+                if self.clock.now() >= deadline:
+                    self._abort_velocity(str(exc))
+
+    def _abort_velocity(self, why: str) -> None:
+        """Safe fallback where starting velocity control failed: hold, then stop the stream."""
+        try:
+            self.set_mode(MODE_LOITER, timeout=3.0)
+        except VehicleError:
+            log.warning("%s: hold after failed OFFBOARD switch not confirmed", self._name)
+        self._stop_stream()
+        raise VehicleError(f"{self._name}: velocity control not started: {why}")
+
+    def stop_velocity_control(self, timeout: float) -> None:
+        self.hold(timeout)
+
+    def hold(self, timeout: float) -> None:
+        # Keep the stream (at zero) until the autopilot confirms the hold: never OFFBOARD without a stream.
+        self.set_velocity(np.zeros(2))
+        if self.state().mode != "AUTO.LOITER":
+            self.set_mode(MODE_LOITER, timeout)
+        self._stop_stream()
+
+    def land(self, timeout: float) -> None:
+        self.set_velocity(np.zeros(2))
+        self.command(21, 0, 0, 0, math.nan, math.nan, math.nan, math.nan, timeout=min(timeout, 3.0))
+        if not wait_until(self.clock, lambda: self.state().mode == "AUTO.LAND" or self.state().landed,
+                          min(timeout, 3.0)):
+            raise VehicleTimeout(f"{self._name}: AUTO.LAND not entered")
+        self._stop_stream()
+        if not wait_until(self.clock, lambda: self.state().landed, timeout):
+            raise VehicleTimeout(f"{self._name}: not landed after {timeout:g} s")
+
+    def return_home(self, timeout: float) -> None:
+        self.set_velocity(np.zeros(2))
+        self.command(20, timeout=min(timeout, 3.0))
+        if not wait_until(self.clock, lambda: self.state().mode in ("AUTO.RTL", "AUTO.LAND") or self.state().landed,
+                          timeout):
+            raise VehicleTimeout(f"{self._name}: AUTO.RTL not entered")
+        self._stop_stream()
+
+    def wait_disarmed(self, timeout: float) -> None:
+        if not wait_until(self.clock, lambda: not self.state().armed, timeout):
+            raise VehicleTimeout(f"{self._name}: still armed after {timeout:g} s")
+
+    # -- camera ---------------------------------------------------------------------------
+
+    def trigger_capture(self) -> None:
+        self._capture_seq += 1
+        # MAV_CMD_IMAGE_START_CAPTURE: p1 camera id (0 all), p2 interval 0, p3 one image, p4 sequence
+        self._send_command(2000, 0, 0, 1, self._capture_seq, component=CAMERA_COMPONENT)
+
+    def captures(self) -> list[CaptureRecord]:
+        with self._lock:
+            return [self._captures[k] for k in sorted(self._captures)]
+
+    # -- lifetime ---------------------------------------------------------------------------
+
+    def close(self) -> None:
+        if self._closed.is_set():
+            return
+        self._closed.set()
+        self._stop_stream()
+        self.link.unsubscribe(self.system_id, self._on_message)

@@ -1,0 +1,210 @@
+"""The per-vehicle offboard state machine: one story, top to bottom, each step one log line.
+
+It reads like MAVSDK's ``offboard_velocity_ned`` example: connect, wait for a
+position, arm, take off, stream zero velocity, start offboard; later hold,
+land, wait for disarm.  Every step has a timeout, and every failure gets its
+safe fallback right where it happens:
+
+===========================  ===================================================
+step fails                   fallback
+===========================  ===================================================
+connect / valid position     nothing flew: give up on this vehicle
+arm                          still on the ground: give up on this vehicle
+take-off                     land (it may be part-way up)
+start velocity control       the backend already held; land
+hold                         land (the stream stays at zero until LAND is in)
+land                         return to launch (RTL), then wait for disarm
+===========================  ===================================================
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+from dataclasses import dataclass, field
+
+from mission.clock import Clock, MonotonicClock
+from mission.vehicle import Vehicle, VehicleError
+
+log = logging.getLogger("mission")
+
+
+class Step(enum.Enum):
+    """Where a vehicle is in the mission (our side, not the autopilot's mode)."""
+
+    IDLE = "idle"
+    CONNECTING = "connecting"
+    ARMING = "arming"
+    TAKING_OFF = "taking_off"
+    STARTING_OFFBOARD = "starting_offboard"
+    FLYING = "flying"
+    HOLDING = "holding"
+    LANDING = "landing"
+    RETURNING = "returning"
+    DONE = "done"  # on the ground, disarmed
+    FAILED = "failed"  # gave up; see ``error``
+    DROPPED = "dropped"  # link lost mid-flight
+
+
+@dataclass
+class Timeouts:
+    """Seconds allowed per step."""
+
+    connect: float = 20.0
+    arm: float = 10.0
+    takeoff: float = 40.0
+    offboard: float = 10.0
+    hold: float = 5.0
+    land: float = 60.0
+    disarm: float = 15.0
+
+
+@dataclass
+class Runner:
+    """Drives one :class:`Vehicle` through the mission steps.
+
+    Attributes
+    ----------
+    vehicle : Vehicle
+    altitude : float
+        Take-off altitude for this vehicle (metres above its take-off point).
+    step : Step
+        Current step.
+    error : str
+        Last failure, if any.
+    events : list of str
+        Every transition, in order (also logged).
+    """
+
+    vehicle: Vehicle
+    altitude: float
+    timeouts: Timeouts = field(default_factory=Timeouts)
+    clock: Clock = field(default_factory=MonotonicClock)
+    step: Step = Step.IDLE
+    error: str = ""
+    events: list[str] = field(default_factory=list)
+    offboard_restarts: int = 0
+
+    @property
+    def name(self) -> str:
+        return self.vehicle.name
+
+    def _to(self, step: Step, line: str) -> None:
+        self.step = step
+        self.events.append(f"{step.value}: {line}")
+        log.info("%s: %s", self.name, line)
+
+    def _fail(self, line: str) -> None:
+        self.error = line
+        self.step = Step.FAILED
+        self.events.append(f"failed: {line}")
+        log.error("%s: %s", self.name, line)
+
+    @property
+    def airborne_under_control(self) -> bool:
+        return self.step in (Step.FLYING, Step.HOLDING)
+
+    # -- the launch story -----------------------------------------------------------
+
+    def connect(self) -> bool:
+        """Wait for heartbeat and a valid position."""
+        self._to(Step.CONNECTING, "waiting for heartbeat and a valid position")
+        try:
+            self.vehicle.connect(self.timeouts.connect)
+        except VehicleError as exc:
+            self._fail(f"not connected: {exc}")
+            return False
+        return True
+
+    def launch(self) -> bool:
+        """Arm, take off, wait for altitude, stream zero velocity, switch to velocity control.
+
+        Returns True once the vehicle flies under velocity control.  On failure
+        the safe fallback has been applied and :attr:`step` is FAILED (or DONE
+        if it landed).
+        """
+        self._to(Step.ARMING, "arming")
+        try:
+            self.vehicle.arm(self.timeouts.arm)
+        except VehicleError as exc:
+            self._fail(f"arming failed, staying on the ground: {exc}")
+            return False
+
+        self._to(Step.TAKING_OFF, f"taking off to {self.altitude:.2f} m")
+        try:
+            self.vehicle.takeoff(self.altitude, self.timeouts.takeoff)
+        except VehicleError as exc:
+            self._fail(f"take-off failed: {exc}")
+            self.land()
+            return False
+
+        self._to(Step.STARTING_OFFBOARD, "streaming zero velocity, switching to velocity control")
+        try:
+            self.vehicle.start_velocity_control(self.timeouts.offboard)
+        except VehicleError as exc:
+            self._fail(f"velocity control refused: {exc}")
+            self.land()
+            return False
+        self._to(Step.FLYING, "under velocity control")
+        return True
+
+    def restart_velocity_control(self) -> bool:
+        """The vehicle left velocity control on its own: put it back once, else hold and land."""
+        if self.offboard_restarts >= 1:
+            self._to(Step.HOLDING, "left velocity control again: holding, then landing")
+            self.hold()
+            self.land()
+            return False
+        self.offboard_restarts += 1
+        self._to(Step.STARTING_OFFBOARD, "left velocity control on its own: switching back once")
+        try:
+            self.vehicle.start_velocity_control(self.timeouts.offboard)
+        except VehicleError as exc:
+            self._fail(f"could not resume velocity control: {exc}")
+            self.land()
+            return False
+        self._to(Step.FLYING, "under velocity control again")
+        return True
+
+    # -- the finish story -------------------------------------------------------------
+
+    def hold(self) -> bool:
+        """Stop velocity control into a hold."""
+        self._to(Step.HOLDING, "holding position")
+        try:
+            self.vehicle.hold(self.timeouts.hold)
+        except VehicleError as exc:
+            self.error = f"hold failed: {exc}"
+            log.warning("%s: hold failed (%s): landing instead", self.name, exc)
+            return False
+        return True
+
+    def land(self) -> bool:
+        """Land and wait for disarm; on failure return to launch."""
+        self._to(Step.LANDING, "landing")
+        try:
+            self.vehicle.land(self.timeouts.land)
+            self._to(Step.LANDING, "landed, waiting for disarm")
+            self.vehicle.wait_disarmed(self.timeouts.disarm)
+        except VehicleError as exc:
+            log.warning("%s: landing not confirmed (%s): returning to launch", self.name, exc)
+            return self.return_home()
+        self._to(Step.DONE, "on the ground, disarmed")
+        return True
+
+    def return_home(self) -> bool:
+        """Return to launch (low battery, or a landing that failed), then wait for disarm."""
+        self._to(Step.RETURNING, "returning to launch")
+        try:
+            self.vehicle.return_home(self.timeouts.hold)
+            self.vehicle.wait_disarmed(self.timeouts.land + self.timeouts.disarm)
+        except VehicleError as exc:
+            self._fail(f"return to launch not confirmed: {exc}")
+            return False
+        self._to(Step.DONE, "home, on the ground, disarmed")
+        return True
+
+    def drop(self, why: str) -> None:
+        """Link lost: stop commanding the vehicle (its own failsafe takes over)."""
+        self.error = why
+        self._to(Step.DROPPED, f"dropped: {why}")
