@@ -23,11 +23,24 @@ from covphoto.errors import InputError
 # name -> module.  Order is the order shown by ``covphoto --help``.
 COMMANDS: dict[str, str] = {
     "plan": "covphoto.commands.plan",
+    "density": "covphoto.commands.density",
+    "reconstruct": "covphoto.commands.reconstruct",
+    "compare": "covphoto.commands.compare",
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """Build the top-level parser with every registered subcommand."""
+def _load(name: str):
+    return importlib.import_module(COMMANDS[name])
+
+
+def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
+    """Build the parser; only the ``selected`` subcommand's module is imported.
+
+    Importing a subcommand module is deferred so that ``covphoto plan`` does not pay
+    for pymavlink or pycolmap, and a broken optional piece cannot take the others down.
+    Without a selected command (``covphoto --help``) every module is imported for its
+    one-line help.
+    """
     parser = argparse.ArgumentParser(
         prog="covphoto",
         description="Second-order coverage control for multi-UAV photogrammetry.",
@@ -35,8 +48,17 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name, module_name in COMMANDS.items():
-        module = importlib.import_module(module_name)
+    for name in COMMANDS:
+        if selected is not None and name != selected:
+            sub.add_parser(name)
+            continue
+        try:
+            module = _load(name)
+        except ImportError as exc:  # shown in the listing, raised when the command is run
+            if selected is not None:
+                raise
+            sub.add_parser(name, help=f"(unavailable: {exc})")
+            continue
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
         module.configure(p)
         p.set_defaults(_run=module.run)
@@ -45,7 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the console script; returns the process exit status."""
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    selected = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(selected if selected in COMMANDS else None)
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")

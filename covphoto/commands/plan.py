@@ -1,0 +1,133 @@
+"""``covphoto plan``: compute an imaging configuration in a kinematic simulation."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+import numpy as np
+
+from covphoto.errors import InputError
+
+HELP = "plan an imaging configuration: run the coverage controller in a kinematic simulation"
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--density", default="phi1", help="preset (phi1, phi2) or density file (.toml/.json); default phi1")
+    parser.add_argument("--agents", "-n", type=int, default=None, help="number of agents (default 9, or the --initial count)")
+    parser.add_argument("--radius", "-r", type=float, default=0.5, help="camera FOV radius r in metres (default 0.5)")
+    parser.add_argument("--region", default="0,0,1.5,1.5", help="x0,y0,x1,y1 or a polygon file (default the paper's 1.5 m square)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random initial / baseline configuration (default 0)")
+    parser.add_argument("--initial", default=None, help="initial positions file (JSON [[x, y], ...] or CSV x,y)")
+    parser.add_argument("--controller", choices=("refined", "paper"), default="refined",
+                        help="paper: eq. (2) only; refined: then lower H_h itself (default)")
+    parser.add_argument("--steps", type=int, default=3000, help="step budget (default 3000)")
+    parser.add_argument("--dt", type=float, default=0.05, help="integration step in seconds (default 0.05)")
+    parser.add_argument("--gain", type=float, default=1.0, help="controller gain k in 1/s (default 1)")
+    parser.add_argument("--max-speed", type=float, default=None, help="per-agent speed limit in m/s")
+    parser.add_argument("--resolution", type=int, default=None, help="quadrature pixels along Q's longer side (default 150)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def build_problem(args: argparse.Namespace):
+    """Region, density, Coverage and initial positions from the shared flags."""
+    from covphoto import Coverage, random_configuration
+    from covphoto.files import load_density, load_positions, load_region
+
+    region = load_region(args.region)
+    phi = load_density(args.density)
+    if args.radius is None or not args.radius > 0:
+        raise InputError(f"--radius must be > 0, got {args.radius}")
+    cov = Coverage(region, phi, args.radius, resolution=args.resolution)
+    if args.initial:
+        P0 = load_positions(args.initial)
+        if args.agents is not None and args.agents != len(P0):
+            raise InputError(f"--agents {args.agents} disagrees with the {len(P0)} positions in {args.initial}")
+    else:
+        n = 9 if args.agents is None else args.agents
+        if n < 2:
+            raise InputError(f"--agents must be >= 2 (second-order coverage needs pairs), got {n}")
+        P0 = random_configuration(region, n, args.seed)
+    if len(P0) < 2:
+        raise InputError(f"need at least 2 agents, got {len(P0)}")
+    outside = ~region.contains(P0)
+    if outside.any():
+        k = int(np.flatnonzero(outside)[0])
+        raise InputError(f"agent {k} at {P0[k].tolist()} is outside the region")
+    return region, phi, cov, P0
+
+
+def summary(cov, res, seed: int) -> dict[str, Any]:
+    """The ``plan --json`` object."""
+    from covphoto import grid_configuration, random_configuration
+
+    n = res.final.shape[0]
+    final = cov.evaluate(res.final)
+    grid = grid_configuration(cov.region, n)
+    rand = random_configuration(cov.region, n, seed)
+    g_ev, r_ev = cov.evaluate(grid), cov.evaluate(rand)
+    return {
+        "region": cov.region.to_list(),
+        "radius": cov.radius,
+        "diameter": cov.diameter,
+        "beta": cov.beta,
+        "density": cov.density.to_dict(),
+        "initial": res.initial.tolist(),
+        "final": res.final.tolist(),
+        "steps": res.steps,
+        "converged": bool(res.converged),
+        "costs": {"H_h": final.H_h, "H_g": final.H_g, "upper": final.upper},
+        "history": {"H_h": res.H_h.tolist(), "H_g": res.H_g.tolist(), "stage": res.stage.tolist()},
+        "baselines": {
+            "grid": {"positions": grid.tolist(), "H_h": g_ev.H_h, "H_g": g_ev.H_g},
+            "random": {"positions": rand.tolist(), "H_h": r_ev.H_h, "H_g": r_ev.H_g},
+        },
+    }
+
+
+def table(out: dict[str, Any]) -> str:
+    """A readable summary of a plan."""
+    rows = [("coverage (final)", out["costs"]["H_h"], out["costs"]["H_g"]),
+            ("uniform grid", out["baselines"]["grid"]["H_h"], out["baselines"]["grid"]["H_g"]),
+            ("random", out["baselines"]["random"]["H_h"], out["baselines"]["random"]["H_g"])]
+    lines = [f"{len(out['final'])} agents, r = {out['radius']:g} m, diam Q = {out['diameter']:.4f} m, beta = {out['beta']:.4f}",
+             f"{out['steps']} steps, {'converged' if out['converged'] else 'NOT converged (step budget)'}",
+             "",
+             f"{'configuration':<18}{'H_h':>12}{'H_g':>12}{'H_g/beta^2':>12}"]
+    for name, hh, hg in rows:
+        lines.append(f"{name:<18}{hh:>12.5f}{hg:>12.5f}{hg / out['beta'] ** 2:>12.5f}")
+    lines += ["", "final positions (x, y) m:"]
+    lines += [f"  {i:>3}: {p[0]:8.4f} {p[1]:8.4f}" for i, p in enumerate(out["final"])]
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from covphoto import plan
+
+    if args.steps < 1:
+        raise InputError(f"--steps must be >= 1, got {args.steps}")
+    region, phi, cov, P0 = build_problem(args)
+    bar = None
+    if sys.stderr.isatty() and not args.json:
+        from tqdm import tqdm
+
+        bar = tqdm(total=args.steps, desc="plan", unit="step", file=sys.stderr, leave=False)
+
+    def progress(step: int, hh: float, hg: float) -> None:
+        if bar is not None:
+            bar.update(1)
+            if step % 20 == 0:
+                bar.set_postfix(H_h=f"{hh:.4f}", H_g=f"{hg:.4f}")
+
+    res = plan(cov, P0, args.controller, dt=args.dt, gain=args.gain, max_speed=args.max_speed,
+               max_steps=args.steps, progress=progress)
+    if bar is not None:
+        bar.close()
+    out = summary(cov, res, args.seed)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(table(out))
+    return 0
