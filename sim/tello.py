@@ -70,6 +70,7 @@ TAKEOFF_HEIGHT = 0.8  # m, where "takeoff" ends
 CLIMB_SPEED = 0.8  # m/s during takeoff / land
 LOW_BATTERY = 10  # percent: lands, refuses takeoff
 STATE_RATE = 10.0  # Hz (SDK)
+PAD_HEIGHTS = (0.3, 1.2)  # m, heights at which pads are detected (the range quoted for the EDU)
 
 _MOVES = {"up": (0, 0, 1), "down": (0, 0, -1), "left": (0, -1, 0), "right": (0, 1, 0), "forward": (1, 0, 0), "back": (-1, 0, 0)}
 _READS = ("speed?", "battery?", "time?", "wifi?", "sdk?", "sn?", "height?", "temp?", "attitude?", "baro?", "tof?", "acceleration?")
@@ -127,7 +128,7 @@ class EmulatedTello:
     pads : sequence of Pad
         Mission pads on the floor.
     pad_range : float
-        Horizontal distance (m) within which a pad below is detected (at 0.3-3 m).
+        Horizontal distance (m) within which a pad below is detected (at 0.3-1.2 m).
     index : int
         Used for the serial number.
     """
@@ -445,7 +446,7 @@ class EmulatedTello:
 
     def detect_pad(self) -> tuple[Pad, np.ndarray, int] | None:
         """The pad in view, the drone's (x, y, z) cm in its frame, and yaw to it (deg)."""
-        if not self.mon or self.mdirection == 1 or not 0.3 <= self.altitude <= 3.0:
+        if not self.mon or self.mdirection == 1 or not PAD_HEIGHTS[0] <= self.altitude <= PAD_HEIGHTS[1]:
             return None
         best = None
         for pad in self.pads:

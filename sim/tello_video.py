@@ -16,6 +16,7 @@ as the Tello does.
 from __future__ import annotations
 
 import math
+from fractions import Fraction
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -134,7 +135,7 @@ class H264Encoder:
         ctx.width, ctx.height = size
         ctx.pix_fmt = "yuv420p"
         ctx.framerate = fps
-        ctx.time_base = f"1/{fps}"
+        ctx.time_base = Fraction(1, fps)
         ctx.gop_size = fps
         ctx.max_b_frames = 0
         ctx.options = {"preset": "ultrafast", "tune": "zerolatency", "repeat-headers": "1"}

@@ -8,16 +8,16 @@ beyond it):
 - the floor is plain: a flat, uniform beige with only a faint, very
   low-frequency mottling (a few per cent over tens of centimetres), which gives
   SIFT next to nothing to detect;
-- the objects are boxes, cans, domes and stepped blocks, 5 to 12 cm across and
+- the objects are boxes, cans, domes and stepped blocks, 3 to 8 cm across and
   2 to 12 cm high (real relief, so the reconstruction is truly 3D), each with a
   distinctive texture (multi-scale colour noise, stripes and printed letters,
   like the packaging and books of a real table-top scene) and a millimetre
   surface relief;
-- object centres are a thinned Poisson process: candidates are drawn uniformly
-  at a fixed peak rate and kept with probability
-  ``(phi(q) - floor) / max(phi - floor)``, so the object density (hence the
-  SIFT feature density) is proportional to the non-constant part of phi and
-  is zero where phi is at its floor.  Overlapping candidates are dropped.
+- object sites are a jittered lattice (one candidate per 8.5 cm cell) thinned
+  by ordered dithering against ``w(q) = (phi(q) - floor) / max(phi - floor)``,
+  so the object density (hence the SIFT feature density) is proportional to the
+  non-constant part of phi, with little sampling noise, and zero where phi is
+  at its floor.  Objects never overlap (each stays inside its cell).
 
 Everything is fixed before any comparison is run: the peak rate, sizes, heights
 and textures are constants of this module, the same for every phi and every
@@ -42,10 +42,10 @@ TEXEL = 0.00125
 #: Extra ground around the region bounds (m): a camera over the boundary of Q at
 #: r = 0.5 m sees 0.5 m beyond it.
 MARGIN = 0.6
-#: Object centres per square metre where phi is at its maximum (before overlaps
-#: are removed).
-PEAK_RATE = 150.0
-#: Distance kept between two objects' bounding circles (m).
+#: Side of the lattice cell that holds at most one object (m): where phi peaks,
+#: every cell has an object.
+CELL = 0.085
+#: Least distance between two objects' bounding circles (m).
 GAP = 0.008
 FLOOR_RGB = (0.60, 0.56, 0.50)
 KINDS = ("box", "can", "dome", "steps")
@@ -192,39 +192,44 @@ def _sample_objects(phi: Any, bounds: tuple[float, float, float, float], rng: np
                     ) -> list[WorldObject]:
     xmin, ymin, xmax, ymax = bounds
     gx, gy = np.meshgrid(np.linspace(xmin, xmax, 121), np.linspace(ymin, ymax, 121))
-    grid = np.column_stack([gx.ravel(), gy.ravel()])
     floor = float(getattr(phi, "floor", 0.0))
-    excess_max = float(np.max(phi(grid)) - floor)
-    area = (xmax - xmin) * (ymax - ymin)
-    n_cand = int(rng.poisson(PEAK_RATE * area))
-    cand = np.column_stack([rng.uniform(xmin, xmax, n_cand), rng.uniform(ymin, ymax, n_cand)])
-    keep_p = (phi(cand) - floor) / excess_max if excess_max > 0 else np.zeros(n_cand)
-    u = rng.random(n_cand)
+    excess_max = float(np.max(phi(np.column_stack([gx.ravel(), gy.ravel()]))) - floor)
+    # A jittered lattice of candidate sites, one per CELL x CELL square, kept by ordered
+    # dithering against w = (phi - floor) / max: every 4 x 4 block of cells keeps
+    # round(16 * mean w) objects, so the object density follows phi with far less
+    # noise than independent coin flips would give.
+    nx, ny = int(round((xmax - xmin) / CELL)), int(round((ymax - ymin) / CELL))
+    cx = xmin + (np.arange(nx) + 0.5) * (xmax - xmin) / nx
+    cy = ymin + (np.arange(ny) + 0.5) * (ymax - ymin) / ny
+    bayer = (np.array([[0, 8, 2, 10], [12, 4, 14, 6], [3, 11, 1, 9], [15, 7, 13, 5]]) + 0.5) / 16.0
+    oy, ox = (int(v) for v in rng.integers(0, 4, size=2))
     objects: list[WorldObject] = []
-    for q, p, uu in zip(cand, keep_p, u):
-        kind = KINDS[int(rng.integers(len(KINDS)))]
-        if kind == "box":
-            half = (rng.uniform(0.025, 0.06), rng.uniform(0.025, 0.05))
-            h = rng.uniform(0.02, 0.10)
-        elif kind == "can":
-            rad = rng.uniform(0.025, 0.05)
-            half, h = (rad, rad), rng.uniform(0.04, 0.12)
-        elif kind == "dome":
-            rad = rng.uniform(0.03, 0.055)
-            half, h = (rad, rad), rad * rng.uniform(0.5, 0.9)
-        else:
-            half = (rng.uniform(0.035, 0.06), rng.uniform(0.035, 0.06))
-            h = rng.uniform(0.04, 0.09)
-        obj = WorldObject(kind, (float(q[0]), float(q[1])), (float(half[0]), float(half[1])),
-                          float(h), float(rng.uniform(0, np.pi)))
-        if uu >= p:
-            continue
-        cx, cy = obj.centre
-        if cx - obj.radius < xmin or cx + obj.radius > xmax or cy - obj.radius < ymin or cy + obj.radius > ymax:
-            continue
-        if any(np.hypot(cx - o.centre[0], cy - o.centre[1]) < obj.radius + o.radius + GAP for o in objects):
-            continue
-        objects.append(obj)
+    for iy in range(ny):
+        for ix in range(nx):
+            kind = KINDS[int(rng.integers(len(KINDS)))]
+            if kind == "box":
+                half = (rng.uniform(0.02, 0.032), rng.uniform(0.016, 0.026))
+                h = rng.uniform(0.02, 0.10)
+            elif kind == "can":
+                rad = rng.uniform(0.02, 0.036)
+                half, h = (rad, rad), rng.uniform(0.04, 0.12)
+            elif kind == "dome":
+                rad = rng.uniform(0.024, 0.038)
+                half, h = (rad, rad), rad * rng.uniform(0.5, 0.9)
+            else:
+                a = rng.uniform(0.02, 0.027)
+                half, h = (a, rng.uniform(0.018, 0.027)), rng.uniform(0.04, 0.09)
+            radius = float(np.hypot(*half)) if kind in ("box", "steps") else float(half[0])
+            slack = max(0.5 * CELL - radius - 0.5 * GAP, 0.0)  # jitter that keeps the object in its cell
+            q = (cx[ix] + rng.uniform(-slack, slack), cy[iy] + rng.uniform(-slack, slack))
+            angle = float(rng.uniform(0, np.pi))
+            w = (float(phi(np.array([q]))[0]) - floor) / excess_max if excess_max > 0 else 0.0
+            if w <= bayer[(iy + oy) % 4, (ix + ox) % 4]:
+                continue
+            if q[0] - radius < xmin or q[0] + radius > xmax or q[1] - radius < ymin or q[1] + radius > ymax:
+                continue
+            objects.append(WorldObject(kind, (float(q[0]), float(q[1])), (float(half[0]), float(half[1])),
+                                       float(h), angle))
     return objects
 
 

@@ -1,0 +1,605 @@
+"""A fleet of emulated PX4 vehicles on UDP, run in-process by one background thread.
+
+One selector loop serves every vehicle: it wakes when a datagram arrives or when
+the earliest vehicle has telemetry (or a physics step) due, so 50 vehicles at PX4's
+full stream rates cost a fraction of one core (see ``bench/bench_sim.py``).
+
+Ports follow PX4 SITL's multi-vehicle convention: vehicle i (system id i+1) sends
+its "onboard" stream to ``host:offboard_base_port + i`` (the offboard API port: a
+client listens there, ``udpin://127.0.0.1:PORT`` for pymavlink,
+``udpin://0.0.0.0:PORT`` for MAVSDK) and a "normal" stream to the ground station
+port.  With ports left as None, free ports are picked so tests can run in parallel.
+
+Faults are scripted per vehicle, either up front (``faults=``) or at run time
+(:meth:`SimFleet.kill`, :meth:`SimFleet.cut_link`, :meth:`SimFleet.set_packet_loss`,
+:meth:`SimFleet.set_latency`, :meth:`SimFleet.drain_battery`, :meth:`SimFleet.set_gps`).
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import logging
+import math
+import os
+import queue
+import random
+import selectors
+import socket
+import tempfile
+import threading
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+import numpy as np
+
+from sim.clock import RealClock
+from sim.vehicle import CaptureRequest, Vehicle, VehicleOptions
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
+
+#: PX4 SITL's default location (Zurich), lat, lon, alt AMSL.
+DEFAULT_HOME = (47.397742, 8.545594, 488.0)
+
+
+@dataclass
+class Faults:
+    """Faults scripted for one vehicle; times are seconds after ``start()``.
+
+    Attributes
+    ----------
+    loss : float
+        Probability that a datagram is dropped, each direction independently.
+    latency : float
+        One-way delay added to every datagram, seconds.
+    cut_at, cut_for : float, optional
+        The link goes silent both ways at ``cut_at`` for ``cut_for`` seconds
+        (None = for good).
+    die_at : float, optional
+        The vehicle dies (stops sending and answering) at this time.
+    battery_drain : float, optional
+        Battery fraction lost per second while armed (default: a 30 min pack).
+    gps_ok : bool
+        False: no valid position (arming and position modes are denied).
+    """
+
+    loss: float = 0.0
+    latency: float = 0.0
+    cut_at: float | None = None
+    cut_for: float | None = None
+    die_at: float | None = None
+    battery_drain: float | None = None
+    gps_ok: bool = True
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    """Where to reach one simulated vehicle.
+
+    Attributes
+    ----------
+    index : int
+        Vehicle index in the fleet (0-based).
+    sysid : int
+        MAVLink system id (index + 1 by default).
+    client_port : int
+        Offboard API port the vehicle sends to; the client listens there.
+    vehicle_port : int
+        The vehicle's own UDP port for that link.
+    gcs_port, gcs_vehicle_port : int or None
+        Ground-station stream: where it goes, and the vehicle's port for it.
+    host : str
+        Host the sockets are on.
+    start : (east, north)
+        Start position in the region frame, metres.
+    """
+
+    index: int
+    sysid: int
+    client_port: int
+    vehicle_port: int
+    gcs_port: int | None
+    gcs_vehicle_port: int | None
+    host: str
+    start: tuple[float, float]
+
+    @property
+    def pymavlink_url(self) -> str:
+        """Connection string for pymavlink's ``mavutil.mavlink_connection``."""
+        return f"udpin:{self.host}:{self.client_port}"
+
+    @property
+    def mavsdk_url(self) -> str:
+        """Connection string for MAVSDK's ``add_any_connection``."""
+        return f"udpin://0.0.0.0:{self.client_port}"
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-dict form (for ``--json``)."""
+        return {"index": self.index, "sysid": self.sysid, "host": self.host, "client_port": self.client_port,
+                "vehicle_port": self.vehicle_port, "gcs_port": self.gcs_port,
+                "gcs_vehicle_port": self.gcs_vehicle_port, "start": list(self.start),
+                "pymavlink_url": self.pymavlink_url, "mavsdk_url": self.mavsdk_url}
+
+
+def free_udp_ports(count: int, host: str = "127.0.0.1") -> list[int]:
+    """Return ``count`` distinct UDP ports that are free right now on ``host``."""
+    socks = []
+    try:
+        for _ in range(count):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind((host, 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def layout_positions(n: int, layout: str | np.ndarray | Sequence, seed: int = 0, spacing: float = 3.0,
+                     region: Any = None) -> np.ndarray:
+    """Start positions (n, 2) in the region frame.
+
+    Parameters
+    ----------
+    layout : "grid", "random" or array-like (n, 2)
+        "grid": a square grid ``spacing`` metres apart, south-west corner at the
+        origin (or ``covphoto.grid_configuration(region, n)`` when ``region`` is
+        given); "random": uniform over that grid's square, seeded (or
+        ``covphoto.random_configuration``).
+    """
+    if isinstance(layout, str):
+        if layout not in ("grid", "random"):
+            raise ValueError(f"layout must be 'grid', 'random' or an (n, 2) array, got {layout!r}")
+        if region is not None:
+            import covphoto
+
+            if layout == "grid":
+                return np.asarray(covphoto.grid_configuration(region, n), float)
+            return np.asarray(covphoto.random_configuration(region, n, seed), float)
+        cols = max(1, math.ceil(math.sqrt(n)))
+        if layout == "grid":
+            return np.array([[(i % cols) * spacing, (i // cols) * spacing] for i in range(n)], float)
+        rng = np.random.default_rng(seed)
+        return rng.uniform(0.0, spacing * cols, size=(n, 2))
+    arr = np.asarray(layout, float)
+    if arr.shape != (n, 2) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"layout array must be finite with shape ({n}, 2), got {arr.shape}")
+    return arr
+
+
+class _Slot:
+    """Per-vehicle I/O state owned by the loop thread."""
+
+    def __init__(self, vehicle: Vehicle, socks: list[socket.socket], faults: Faults, seed: int) -> None:
+        self.vehicle = vehicle
+        self.socks = socks
+        self.faults = faults
+        self.rng = random.Random(seed)
+        self.dead = False
+        self.cut_until = -math.inf  # link silent while now < cut_until
+        self.cut_from = math.inf
+        self.dropped = 0
+
+
+class SimFleet:
+    """N emulated PX4 vehicles on UDP, in-process.
+
+    Parameters
+    ----------
+    n : int
+        Number of vehicles (system ids ``sysid_base .. sysid_base + n - 1``).
+    layout : "grid", "random" or array (n, 2)
+        Start positions in the region frame (see :func:`layout_positions`).
+    seed : int
+        Seeds the random layout, the position noise and the packet-loss draws.
+    home : (lat, lon) or (lat, lon, alt)
+        Geodetic origin of the region frame; default PX4 SITL's.
+    offboard_base_port : int, optional
+        Vehicle i sends its onboard stream to ``offboard_base_port + i``
+        (PX4: 14540). None: pick free ports.
+    gcs_port : int, None or False
+        Ground-station port every vehicle also streams to (PX4: 14550). None: a
+        free port; False: no ground-station link.
+    host : str
+        Address everything binds to and sends to.
+    local_base_port, gcs_local_base_port : int, optional
+        The vehicles' own ports (PX4: 14580 + i and 18570 + i). None: free ports.
+    signing_key : bytes, optional
+        32-byte MAVLink 2 secret key; vehicles then accept only signed messages.
+    speed_limit : float, optional
+        Horizontal speed cap, m/s (MPC_XY_VEL_MAX).
+    faults : Faults or dict[int, Faults], optional
+        Faults for all vehicles, or per vehicle index.
+    image_dir : str, optional
+        Where the camera writes its images (default: a new temporary directory).
+    renderer : callable, optional
+        ``renderer(east, north, alt, yaw) -> (H, W, 3) uint8``; default
+        :func:`sim.render.placeholder_renderer`.
+    clock : object with ``now()``, optional
+        Time source (default monotonic wall time; MAVLink clients need real time).
+    rate : float
+        Physics integration rate, Hz.
+    params : dict, optional
+        PX4 parameter overrides applied to every vehicle.
+    position_noise : float
+        Std. dev. (m) of seeded noise on reported positions.
+    offboard_warmup : float
+        Seconds of > 2 Hz setpoint stream required before OFFBOARD is accepted.
+    sysid_base : int
+        System id of vehicle 0.
+    region : covphoto.Region, optional
+        If given, "grid"/"random" layouts come from covphoto's configurations.
+    spacing : float
+        Grid spacing of the default layouts, m.
+    telemetry : bool
+        False: no periodic telemetry (the benchmark's baseline); commands still work.
+
+    Examples
+    --------
+    >>> with SimFleet(3) as fleet:                      # doctest: +SKIP
+    ...     print(fleet.endpoints[0].pymavlink_url)
+    """
+
+    def __init__(self, n: int, layout: str | np.ndarray | Sequence = "grid", seed: int = 0,
+                 home: Sequence[float] = DEFAULT_HOME[:2], offboard_base_port: int | None = None,
+                 gcs_port: int | None | bool = None, host: str = "127.0.0.1", signing_key: bytes | None = None,
+                 speed_limit: float | None = None, faults: Faults | dict[int, Faults] | None = None,
+                 image_dir: str | None = None, renderer: Callable[..., np.ndarray] | None = None,
+                 clock: Any = None, rate: float = 50.0, params: dict[str, float] | None = None,
+                 position_noise: float = 0.0, offboard_warmup: float = 1.0, sysid_base: int = 1,
+                 local_base_port: int | None = None, gcs_local_base_port: int | None = None,
+                 region: Any = None, spacing: float = 3.0, telemetry: bool = True) -> None:
+        if n < 1:
+            raise ValueError("n must be >= 1")
+        if signing_key is not None and len(signing_key) != 32:
+            raise ValueError("signing_key must be 32 bytes")
+        if len(home) not in (2, 3):
+            raise ValueError("home must be (lat, lon) or (lat, lon, alt)")
+        self.n = n
+        self.host = host
+        self.clock = clock or RealClock()
+        self.home = (float(home[0]), float(home[1]), float(home[2]) if len(home) == 3 else DEFAULT_HOME[2])
+        self.positions = layout_positions(n, layout, seed, spacing, region)
+        self.image_dir = image_dir
+        self.renderer = renderer
+        self.signing_key = signing_key
+        self._seed = seed
+        self._speed_limit = speed_limit
+        self._telemetry = telemetry
+        self._options = dict(rate=rate, params=dict(params or {}), position_noise=position_noise,
+                             offboard_warmup=offboard_warmup)
+        if isinstance(faults, Faults) or faults is None:
+            self._faults = {i: Faults(**vars(faults)) if faults else Faults() for i in range(n)}
+        else:
+            self._faults = {i: faults.get(i, Faults()) for i in range(n)}
+        client_ports = ([offboard_base_port + i for i in range(n)] if offboard_base_port is not None
+                        else free_udp_ports(n, host))
+        self._gcs_port = (None if gcs_port is False else
+                          gcs_port if isinstance(gcs_port, int) and gcs_port is not True else free_udp_ports(1, host)[0])
+        self._client_ports = client_ports
+        self._local_base = local_base_port
+        self._gcs_local_base = gcs_local_base_port
+        self._sysid_base = sysid_base
+        self._slots: list[_Slot] = []
+        self.endpoints: list[Endpoint] = []
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._calls: queue.Queue = queue.Queue()
+        self._done_captures: queue.Queue = queue.Queue()
+        self._executor: ThreadPoolExecutor | None = None
+        self._wake_r: socket.socket | None = None
+        self._wake_w: socket.socket | None = None
+        self._t0 = 0.0
+        self.error: BaseException | None = None
+
+    # --------------------------------------------------------------- lifecycle
+    def start(self) -> "SimFleet":
+        """Bind the sockets, create the vehicles and start the loop thread."""
+        if self._thread is not None:
+            raise RuntimeError("fleet already started")
+        now = self.clock.now()
+        self._t0 = now
+        for i in range(self.n):
+            sysid = self._sysid_base + i
+            socks, links = [], []
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind((self.host, self._local_base + i if self._local_base is not None else 0))
+            s.setblocking(False)
+            socks.append(s)
+            links.append(("onboard", (self.host, self._client_ports[i])))
+            if self._gcs_port is not None:
+                g = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                g.bind((self.host, self._gcs_local_base + i if self._gcs_local_base is not None else 0))
+                g.setblocking(False)
+                socks.append(g)
+                links.append(("normal", (self.host, self._gcs_port)))
+            f = self._faults[i]
+            opts = VehicleOptions(seed=self._seed, **self._options)
+            v = Vehicle(sysid, tuple(self.positions[i]), self.home, links, now, speed_limit=self._speed_limit,
+                        signing_key=self.signing_key, options=opts)
+            if not self._telemetry:
+                for lk in v.links:
+                    lk.intervals.clear()
+                    lk.next_due.clear()
+            v.gps_ok = f.gps_ok
+            if f.battery_drain is not None:
+                v.battery_drain = f.battery_drain
+            slot = _Slot(v, socks, f, self._seed * 7919 + i)
+            if f.cut_at is not None:
+                slot.cut_from = now + f.cut_at
+                slot.cut_until = math.inf if f.cut_for is None else now + f.cut_at + f.cut_for
+            self._slots.append(slot)
+            self.endpoints.append(Endpoint(i, sysid, self._client_ports[i], s.getsockname()[1], self._gcs_port,
+                                           socks[1].getsockname()[1] if len(socks) > 1 else None, self.host,
+                                           (float(self.positions[i][0]), float(self.positions[i][1]))))
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-camera")
+        self._thread = threading.Thread(target=self._run, name="sim-fleet", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the loop and close every socket (idempotent)."""
+        if self._thread is None:
+            return
+        self._stop.set()
+        self._wake()
+        self._thread.join(timeout=5.0)
+        self._thread = None
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+        for slot in self._slots:
+            for s in slot.socks:
+                s.close()
+        for s in (self._wake_r, self._wake_w):
+            if s is not None:
+                s.close()
+
+    def __enter__(self) -> "SimFleet":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def client_ports(self) -> list[int]:
+        """Offboard API ports the vehicles send to, known before :meth:`start`."""
+        return list(self._client_ports)
+
+    @property
+    def vehicles(self) -> list[Vehicle]:
+        """The vehicles (read their state freely; change it through :meth:`call`)."""
+        return [s.vehicle for s in self._slots]
+
+    def _wake(self) -> None:
+        try:
+            if self._wake_w is not None:
+                self._wake_w.send(b"x")
+        except OSError:
+            pass
+
+    def call(self, fn: Callable[[], T], timeout: float = 5.0) -> T:
+        """Run ``fn()`` on the loop thread (safe access to vehicles) and return its result."""
+        if self._thread is None or threading.current_thread() is self._thread:
+            return fn()
+        done = threading.Event()
+        box: list = []
+
+        def job() -> None:
+            try:
+                box.append((True, fn()))
+            except BaseException as exc:  # handed back to the caller
+                box.append((False, exc))
+            done.set()
+
+        self._calls.put(job)
+        self._wake()
+        if not done.wait(timeout):
+            raise TimeoutError("fleet loop did not answer")
+        ok, value = box[0]
+        if not ok:
+            raise value
+        return value
+
+    # ------------------------------------------------------------------ faults
+    def kill(self, i: int) -> None:
+        """Vehicle ``i`` dies: it stops sending and stops answering, for good."""
+        self.call(lambda: setattr(self._slots[i], "dead", True))
+
+    def cut_link(self, i: int, duration: float | None = None) -> None:
+        """Cut vehicle ``i``'s links both ways now, for ``duration`` s (None: until restored)."""
+        def do() -> None:
+            now = self.clock.now()
+            self._slots[i].cut_from = now
+            self._slots[i].cut_until = math.inf if duration is None else now + duration
+        self.call(do)
+
+    def restore_link(self, i: int) -> None:
+        """End a link cut of vehicle ``i``."""
+        def do() -> None:
+            self._slots[i].cut_from = math.inf
+            self._slots[i].cut_until = -math.inf
+        self.call(do)
+
+    def set_packet_loss(self, i: int, probability: float) -> None:
+        """Drop each datagram to/from vehicle ``i`` with ``probability``."""
+        if not 0.0 <= probability <= 1.0:
+            raise ValueError("probability must be in [0, 1]")
+        self.call(lambda: setattr(self._slots[i].faults, "loss", float(probability)))
+
+    def set_latency(self, i: int, seconds: float) -> None:
+        """Delay every datagram to/from vehicle ``i`` by ``seconds`` (one way)."""
+        if seconds < 0:
+            raise ValueError("latency must be >= 0")
+        self.call(lambda: setattr(self._slots[i].faults, "latency", float(seconds)))
+
+    def drain_battery(self, i: int, per_second: float, level: float | None = None) -> None:
+        """Drain vehicle ``i``'s battery at ``per_second`` (fraction/s), optionally setting ``level`` first."""
+        def do() -> None:
+            v = self._slots[i].vehicle
+            v.battery_drain = float(per_second)
+            if level is not None:
+                v.battery = float(level)
+        self.call(do)
+
+    def set_gps(self, i: int, ok: bool) -> None:
+        """Give or take away vehicle ``i``'s valid position."""
+        self.call(lambda: setattr(self._slots[i].vehicle, "gps_ok", bool(ok)))
+
+    def stats(self, i: int) -> dict[str, int]:
+        """Counters of vehicle ``i`` (received, bad, rejected, dropped by faults...)."""
+        return self.call(lambda: {**self._slots[i].vehicle.stats, "dropped_by_faults": self._slots[i].dropped})
+
+    # -------------------------------------------------------------------- loop
+    def _link_down(self, slot: _Slot, now: float) -> bool:
+        if slot.dead:
+            return True
+        f = slot.faults
+        if f.die_at is not None and now >= self._t0 + f.die_at:
+            slot.dead = True
+            return True
+        return slot.cut_from <= now < slot.cut_until
+
+    def _drop(self, slot: _Slot) -> bool:
+        p = slot.faults.loss
+        if p > 0.0 and slot.rng.random() < p:
+            slot.dropped += 1
+            return True
+        return False
+
+    def _flush(self, slot: _Slot, now: float, delayed: list, seq: Any) -> None:
+        out = slot.vehicle.drain()
+        if not out:
+            return
+        if self._link_down(slot, now):
+            return
+        lat = slot.faults.latency
+        for li, buf, dest in out:
+            if self._drop(slot):
+                continue
+            if lat > 0.0:
+                heapq.heappush(delayed, (now + lat, next(seq), 1, slot, li, buf, dest))
+                continue
+            try:
+                slot.socks[li].sendto(buf, dest)
+            except OSError:
+                pass
+
+    def _captures(self, slot: _Slot) -> None:
+        reqs = slot.vehicle.take_captures()
+        for req in reqs:
+            assert self._executor is not None
+            self._executor.submit(self._render, slot, req)
+
+    def _render(self, slot: _Slot, req: CaptureRequest) -> None:
+        try:
+            import cv2
+
+            if self.renderer is None:
+                from sim.render import placeholder_renderer as renderer
+            else:
+                renderer = self.renderer
+            if self.image_dir is None:
+                self.image_dir = tempfile.mkdtemp(prefix="covphoto-sim-")
+            os.makedirs(self.image_dir, exist_ok=True)
+            img = np.asarray(renderer(req.east, req.north, req.alt, req.yaw))
+            if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+                raise ValueError(f"renderer returned {img.shape} {img.dtype}, expected (H, W, 3) uint8")
+            path = os.path.abspath(os.path.join(self.image_dir, f"sys{req.sysid:03d}_img{req.image_index:05d}.jpg"))
+            if not cv2.imwrite(path, img):
+                raise OSError(f"could not write {path}")
+            req.path, req.ok = path, True
+        except Exception:  # the capture fails, the vehicle keeps flying
+            log.exception("camera capture %d of system %d failed", req.image_index, req.sysid)
+            req.ok = False
+        self._done_captures.put((slot, req))
+        self._wake()
+
+    def _run(self) -> None:
+        try:
+            self._loop()
+        except BaseException as exc:  # surfaced to tests via fleet.error
+            self.error = exc
+            log.exception("simulator loop crashed")
+
+    def _loop(self) -> None:
+        sel = selectors.DefaultSelector()
+        assert self._wake_r is not None
+        sel.register(self._wake_r, selectors.EVENT_READ, None)
+        for slot in self._slots:
+            for li, s in enumerate(slot.socks):
+                sel.register(s, selectors.EVENT_READ, (slot, li))
+        clock = self.clock
+        seq = itertools.count()
+        now = clock.now()
+        heap = [(now, k, slot) for k, slot in enumerate(self._slots)]
+        heapq.heapify(heap)
+        delayed: list = []
+        while not self._stop.is_set():
+            now = clock.now()
+            wake_at = heap[0][0]
+            if delayed and delayed[0][0] < wake_at:
+                wake_at = delayed[0][0]
+            timeout = max(0.0, min(wake_at - now, 0.5))
+            events = sel.select(timeout)
+            now = clock.now()
+            touched: dict[int, _Slot] = {}
+            for key, _ in events:
+                if key.data is None:
+                    try:
+                        while key.fileobj.recv(4096):
+                            pass
+                    except BlockingIOError:
+                        pass
+                    continue
+                slot, li = key.data
+                sock = slot.socks[li]
+                for _ in range(256):
+                    try:
+                        data, addr = sock.recvfrom(65535)
+                    except (BlockingIOError, InterruptedError):
+                        break
+                    except OSError:
+                        break
+                    if self._link_down(slot, now) or self._drop(slot):
+                        continue
+                    if slot.faults.latency > 0.0:
+                        heapq.heappush(delayed, (now + slot.faults.latency, next(seq), 0, slot, li, data, addr))
+                        continue
+                    slot.vehicle.receive(li, data, addr, now)
+                    touched[id(slot)] = slot
+            while delayed and delayed[0][0] <= now:
+                _, _, kind, slot, li, data, addr = heapq.heappop(delayed)
+                if self._link_down(slot, now):
+                    continue
+                if kind == 0:
+                    slot.vehicle.receive(li, data, addr, now)
+                    touched[id(slot)] = slot
+                else:
+                    try:
+                        slot.socks[li].sendto(data, addr)
+                    except OSError:
+                        pass
+            while not self._calls.empty():
+                self._calls.get_nowait()()
+            while not self._done_captures.empty():
+                slot, req = self._done_captures.get_nowait()
+                slot.vehicle.capture_done(req)
+                touched[id(slot)] = slot
+            while heap and heap[0][0] <= now:
+                _, k, slot = heapq.heappop(heap)
+                if slot.dead:
+                    heapq.heappush(heap, (now + 1.0, k, slot))
+                    continue
+                nxt = slot.vehicle.update(now)
+                heapq.heappush(heap, (nxt, k, slot))
+                touched[id(slot)] = slot
+            for slot in touched.values():
+                if slot.vehicle.capture_queue:
+                    self._captures(slot)
+                self._flush(slot, now, delayed, seq)
+        sel.close()
