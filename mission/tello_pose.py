@@ -1,0 +1,263 @@
+"""Where each Tello is: pluggable pose sources in the region frame.
+
+A Tello has no GPS and its own odometry drifts, so the adapter takes position
+from one of:
+
+- :class:`MissionPadPose` - the EDU's mission pads, from its own state stream
+  (``mid``, ``x y z`` in cm relative to the pad in view, ``mpry`` yaw), mapped
+  into the region frame through a surveyed pad layout.  Pad ids repeat (there
+  are only eight): with several pads of one id the one that puts the drone
+  nearest its last known position wins.
+- :class:`MocapUdpJsonPose` - a motion-capture feed as plain UDP JSON, one
+  object per datagram: ``{"name": "tello1", "x": .., "y": .., "z": .., "yaw": ..}``
+  (region frame: x east, y north, z up, metres; yaw radians counter-clockwise
+  from east) or ``{"bodies": [{...}, ...]}``.
+- :class:`MocapMavlinkPose` - a motion-capture feed as MAVLink ATT_POS_MOCAP or
+  ODOMETRY (local NED), as Vicon / OptiTrack bridges send to PX4; one source
+  system id per drone.
+
+Conventions of the pad frame (document of record for the layout file): x along
+the pad's heading, y to its left, z up; ``mpry`` yaw is degrees clockwise from
+the pad's x axis, as the Tello's yaw is clockwise.  A layout entry is the pad's
+centre (east, north) and its heading (radians counter-clockwise from east).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import socket
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+from mission.tello_link import TelloState
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A region-frame pose: metres, heading radians counter-clockwise from east (None: unknown)."""
+
+    east: float
+    north: float
+    alt: float | None
+    heading: float | None
+    time: float
+
+
+@dataclass(frozen=True)
+class PadLocation:
+    """A mission pad on the floor: its id (1..8), centre (east, north) m, heading rad."""
+
+    id: int
+    east: float
+    north: float
+    heading: float = 0.0
+
+
+class PoseSource:
+    """Interface: the latest pose of a named drone."""
+
+    def pose(self, name: str) -> Pose | None:
+        """Latest pose of ``name`` (None if never seen)."""
+        raise NotImplementedError
+
+    def feed_state(self, name: str, state: TelloState) -> None:
+        """A state line of ``name`` arrived (used by sources that read it)."""
+
+    def close(self) -> None:
+        """Release sockets and threads (idempotent)."""
+
+
+def pose_from_pad(pad: PadLocation, state: TelloState) -> Pose:
+    """The region-frame pose implied by a state line that sees ``pad``."""
+    c, s = math.cos(pad.heading), math.sin(pad.heading)
+    x, y = state.x / 100.0, state.y / 100.0
+    return Pose(
+        east=pad.east + x * c - y * s,
+        north=pad.north + x * s + y * c,
+        alt=state.z / 100.0,
+        heading=pad.heading - math.radians(state.mpry[2]),
+        time=state.received,
+    )
+
+
+class MissionPadPose(PoseSource):
+    """Poses from the mission pads each Tello reports in its state stream.
+
+    Parameters
+    ----------
+    pads : sequence of PadLocation
+        The surveyed layout; ids may repeat.
+    start : mapping name -> (east, north), optional
+        Where each drone sits before take-off, to pick among pads of one id.
+    """
+
+    def __init__(self, pads: Sequence[PadLocation], start: Mapping[str, tuple[float, float]] | None = None) -> None:
+        if not pads:
+            raise ValueError("a mission-pad pose source needs at least one pad")
+        self.pads = list(pads)
+        self._last: dict[str, Pose] = {}
+        self._hint = dict(start or {})
+        self._lock = threading.Lock()
+        self.unknown_pad = 0
+
+    def feed_state(self, name: str, state: TelloState) -> None:
+        if not state.pad_detected:
+            return
+        candidates = [pose_from_pad(p, state) for p in self.pads if p.id == state.mid]
+        if not candidates:
+            self.unknown_pad += 1
+            return
+        with self._lock:
+            ref = self._last.get(name)
+            ref_xy = (ref.east, ref.north) if ref is not None else self._hint.get(name)
+            if ref_xy is not None and len(candidates) > 1:
+                candidates.sort(key=lambda p: math.hypot(p.east - ref_xy[0], p.north - ref_xy[1]))
+            self._last[name] = candidates[0]
+
+    def pose(self, name: str) -> Pose | None:
+        with self._lock:
+            return self._last.get(name)
+
+
+class MocapUdpJsonPose(PoseSource):
+    """Poses from a motion-capture system as UDP JSON datagrams (see the module docstring).
+
+    Parameters
+    ----------
+    host, port : str, int
+        Where to listen (port 0: a free one, see :attr:`address`).
+    clock : callable
+        Host time source, seconds (poses are stamped on arrival).
+    """
+
+    def __init__(self, host: str = "0.0.0.0", port: int = 0, clock: Callable[[], float] = time.monotonic) -> None:
+        self.clock = clock
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.bind((host, port))
+        self._sock.settimeout(0.2)
+        self._poses: dict[str, Pose] = {}
+        self._lock = threading.Lock()
+        self.bad_datagrams = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="mocap-json", daemon=True)
+        self._thread.start()
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """Local (host, port) listened on."""
+        return self._sock.getsockname()
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data, _ = self._sock.recvfrom(65536)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            now = self.clock()
+            try:
+                doc = json.loads(data)
+                bodies = doc["bodies"] if isinstance(doc, dict) and "bodies" in doc else [doc]
+                parsed = []
+                for b in bodies:
+                    vals = [float(b["x"]), float(b["y"]), float(b.get("z", math.nan))]
+                    yaw = b.get("yaw")
+                    heading = None if yaw is None else float(yaw)
+                    if not all(math.isfinite(v) for v in vals[:2]) or (heading is not None and not math.isfinite(heading)):
+                        raise ValueError("non-finite pose")
+                    parsed.append((str(b["name"]), Pose(vals[0], vals[1], vals[2] if math.isfinite(vals[2]) else None, heading, now)))
+            except (ValueError, KeyError, TypeError):
+                self.bad_datagrams += 1
+                continue
+            with self._lock:
+                for name, p in parsed:
+                    self._poses[name] = p
+
+    def pose(self, name: str) -> Pose | None:
+        with self._lock:
+            return self._poses.get(name)
+
+    def close(self) -> None:
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        self._sock.close()
+
+
+def _yaw_ned(q: Sequence[float]) -> float:
+    w, x, y, z = q
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+class MocapMavlinkPose(PoseSource):
+    """Poses from MAVLink ATT_POS_MOCAP / ODOMETRY (local NED) on a pymavlink connection.
+
+    Parameters
+    ----------
+    url : str
+        pymavlink connection string, e.g. ``"udpin:0.0.0.0:14445"``.
+    bodies : mapping name -> system id
+        Which MAVLink source system carries which drone's pose.
+    clock : callable
+        Host time source, seconds.
+    """
+
+    NED_FRAMES = (1, 20)  # MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_FRD
+
+    def __init__(self, url: str, bodies: Mapping[str, int], clock: Callable[[], float] = time.monotonic) -> None:
+        from pymavlink import mavutil
+
+        self.clock = clock
+        self._conn = mavutil.mavlink_connection(url, source_system=250, dialect="common")
+        self._names = {int(sysid): name for name, sysid in bodies.items()}
+        self._poses: dict[str, Pose] = {}
+        self._lock = threading.Lock()
+        self.ignored = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="mocap-mavlink", daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = self._conn.recv_match(type=["ATT_POS_MOCAP", "ODOMETRY"], blocking=True, timeout=0.2)
+            except OSError:
+                if self._stop.is_set():
+                    return
+                continue
+            if msg is None:
+                continue
+            name = self._names.get(msg.get_srcSystem())
+            if name is None:
+                self.ignored += 1
+                continue
+            if msg.get_type() == "ODOMETRY" and msg.frame_id not in self.NED_FRAMES:
+                self.ignored += 1
+                continue
+            vals = (msg.x, msg.y, msg.z, *msg.q)
+            if not all(math.isfinite(v) for v in vals):
+                self.ignored += 1
+                continue
+            pose = Pose(east=float(msg.y), north=float(msg.x), alt=-float(msg.z),
+                        heading=math.pi / 2 - _yaw_ned(msg.q), time=self.clock())
+            with self._lock:
+                self._poses[name] = pose
+
+    def pose(self, name: str) -> Pose | None:
+        with self._lock:
+            return self._poses.get(name)
+
+    def close(self) -> None:
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        self._conn.close()
