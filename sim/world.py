@@ -188,21 +188,46 @@ def _object_texture(rng: np.random.Generator, size: int) -> np.ndarray:
     return np.ascontiguousarray(tex8[::-1]).astype(np.float32) / 255.0
 
 
+def _diffuse(w: np.ndarray) -> np.ndarray:
+    """Floyd-Steinberg error diffusion (serpentine) of ``w`` in [0, 1] to a boolean mask."""
+    err = w.astype(float).copy()
+    out = np.zeros(w.shape, bool)
+    ny, nx = w.shape
+    for iy in range(ny):
+        xs = range(nx) if iy % 2 == 0 else range(nx - 1, -1, -1)
+        d = 1 if iy % 2 == 0 else -1
+        for ix in xs:
+            out[iy, ix] = err[iy, ix] >= 0.5
+            e = err[iy, ix] - float(out[iy, ix])
+            if 0 <= ix + d < nx:
+                err[iy, ix + d] += e * 7 / 16
+            if iy + 1 < ny:
+                if 0 <= ix - d < nx:
+                    err[iy + 1, ix - d] += e * 3 / 16
+                err[iy + 1, ix] += e * 5 / 16
+                if 0 <= ix + d < nx:
+                    err[iy + 1, ix + d] += e * 1 / 16
+    return out
+
+
 def _sample_objects(phi: Any, bounds: tuple[float, float, float, float], rng: np.random.Generator
                     ) -> list[WorldObject]:
     xmin, ymin, xmax, ymax = bounds
     gx, gy = np.meshgrid(np.linspace(xmin, xmax, 121), np.linspace(ymin, ymax, 121))
     floor = float(getattr(phi, "floor", 0.0))
     excess_max = float(np.max(phi(np.column_stack([gx.ravel(), gy.ravel()]))) - floor)
-    # A jittered lattice of candidate sites, one per CELL x CELL square, kept by ordered
-    # dithering against w = (phi - floor) / max: every 4 x 4 block of cells keeps
-    # round(16 * mean w) objects, so the object density follows phi with far less
-    # noise than independent coin flips would give.
+    # A jittered lattice of candidate sites, one per CELL x CELL square, kept by
+    # Floyd-Steinberg error diffusion of w = (phi - floor) / max(phi - floor): the
+    # number of objects in any patch of a few cells is the integral of w over it,
+    # give or take one, so the object density follows phi with far less noise
+    # than independent coin flips would give.
     nx, ny = int(round((xmax - xmin) / CELL)), int(round((ymax - ymin) / CELL))
     cx = xmin + (np.arange(nx) + 0.5) * (xmax - xmin) / nx
     cy = ymin + (np.arange(ny) + 0.5) * (ymax - ymin) / ny
-    bayer = (np.array([[0, 8, 2, 10], [12, 4, 14, 6], [3, 11, 1, 9], [15, 7, 13, 5]]) + 0.5) / 16.0
-    oy, ox = (int(v) for v in rng.integers(0, 4, size=2))
+    CX, CY = np.meshgrid(cx, cy)
+    w = (phi(np.column_stack([CX.ravel(), CY.ravel()])) - floor).reshape(ny, nx)
+    w = np.clip(w / excess_max, 0.0, 1.0) if excess_max > 0 else np.zeros_like(w)
+    keep = _diffuse(w)
     objects: list[WorldObject] = []
     for iy in range(ny):
         for ix in range(nx):
@@ -223,8 +248,7 @@ def _sample_objects(phi: Any, bounds: tuple[float, float, float, float], rng: np
             slack = max(0.5 * CELL - radius - 0.5 * GAP, 0.0)  # jitter that keeps the object in its cell
             q = (cx[ix] + rng.uniform(-slack, slack), cy[iy] + rng.uniform(-slack, slack))
             angle = float(rng.uniform(0, np.pi))
-            w = (float(phi(np.array([q]))[0]) - floor) / excess_max if excess_max > 0 else 0.0
-            if w <= bayer[(iy + oy) % 4, (ix + ox) % 4]:
+            if not keep[iy, ix]:
                 continue
             if q[0] - radius < xmin or q[0] + radius > xmax or q[1] - radius < ymin or q[1] + radius > ymax:
                 continue

@@ -1,0 +1,98 @@
+"""``covphoto reconstruct IMAGE_DIR``: pycolmap structure-from-motion of an image set."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from covphoto.errors import InputError
+
+HELP = "reconstruct a folder of images with pycolmap (SIFT, exhaustive matching, incremental mapping)"
+
+log = logging.getLogger(__name__)
+
+
+def add_recording_args(parser: argparse.ArgumentParser) -> None:
+    """rerun's flags through the project's recording module, when it is installed."""
+    try:
+        from covphoto import recording
+    except ImportError:  # pragma: no cover - the recording module ships with the package
+        return
+    recording.add_args(parser)
+
+
+def open_recording(args: argparse.Namespace, command: str):  # type: ignore[no-untyped-def]
+    """A recorder for ``command`` (None when recording is unavailable or switched off)."""
+    try:
+        from covphoto import recording
+    except ImportError:  # pragma: no cover
+        return None
+    if not hasattr(args, "no_rrd"):
+        return None
+    rec = recording.open(args, "covphoto", command)
+    return rec if rec.enabled else None
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("image_dir", metavar="IMAGE_DIR", help="folder of images (files directly inside it)")
+    parser.add_argument("--work-dir", metavar="DIR",
+                        help="folder for the COLMAP database, models and points.ply (default: IMAGE_DIR/colmap)")
+    parser.add_argument("--camera", metavar="FX,FY,CX,CY",
+                        help="known PINHOLE intrinsics in pixels, held fixed (default: COLMAP estimates them)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    parser.add_argument("--threads", type=int, default=2, help="extraction/matching threads (default 2)")
+    parser.add_argument("--min-model-size", type=int, default=2, help="smallest model kept, in images (default 2)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    add_recording_args(parser)
+
+
+def _check_camera(text: str | None) -> str | None:
+    if text is None:
+        return None
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise InputError(f"--camera: expected four numbers FX,FY,CX,CY, got {text!r}") from None
+    if len(vals) != 4 or vals[0] <= 0 or vals[1] <= 0:
+        raise InputError(f"--camera: expected FX,FY,CX,CY with positive focal lengths, got {text!r}")
+    return ",".join(repr(v) for v in vals)
+
+
+def run(args: argparse.Namespace) -> int:
+    from covphoto import photogrammetry
+
+    image_dir = Path(args.image_dir)
+    if not image_dir.is_dir():
+        raise InputError(f"IMAGE_DIR: {image_dir} is not a directory")
+    if args.threads < 1:
+        raise InputError(f"--threads must be >= 1, got {args.threads}")
+    if args.min_model_size < 2:
+        raise InputError(f"--min-model-size must be >= 2, got {args.min_model_size}")
+    camera = _check_camera(args.camera)
+    work = Path(args.work_dir) if args.work_dir else image_dir / "colmap"
+    res = photogrammetry.reconstruct(image_dir, work, camera_params=camera, seed=args.seed,
+                                     num_threads=args.threads, min_model_size=args.min_model_size)
+    if res.message:
+        print(f"covphoto reconstruct: {res.message}", file=sys.stderr)
+    rec = open_recording(args, "reconstruct")
+    if rec is not None:
+        if res.points:
+            xyz, rgb, centres = photogrammetry.load_points(work)
+            rec.log_point_cloud(xyz, rgb, centres, name=image_dir.name or "model")
+        rec.close()
+    out = res.to_dict()
+    out["image_dir"] = str(image_dir)
+    out["work_dir"] = str(work)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"{res.images} images: {res.registered} registered, {res.discarded} discarded; "
+              f"{res.points} points in the largest of {len(res.models)} model(s); "
+              f"mean reprojection error {out['mean_reprojection_error'] or float('nan'):.3f} px; "
+              f"{res.wall_time:.1f} s")
+        if res.ply:
+            print(f"point cloud: {res.ply}")
+    return 0
