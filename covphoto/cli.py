@@ -26,6 +26,10 @@ COMMANDS: dict[str, str] = {
     "density": "covphoto.commands.density",
     "reconstruct": "covphoto.commands.reconstruct",
     "compare": "covphoto.commands.compare",
+    "fly": "mission.fly",
+    "agent": "mission.agent",
+    "sim": "sim.cli",
+    "inspect": "covphoto.commands.inspect",
 }
 
 

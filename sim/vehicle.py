@@ -21,6 +21,7 @@ Components: the autopilot is component 1, its camera component 100
 
 from __future__ import annotations
 
+import logging
 import math
 import random
 import time
@@ -32,6 +33,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from sim import px4
 
+log = logging.getLogger(__name__)
 EARTH_RADIUS = 6378137.0
 CAMERA_COMPONENT = mavlink.MAV_COMP_ID_CAMERA
 AUTOPILOT_COMPONENT = mavlink.MAV_COMP_ID_AUTOPILOT1
@@ -90,6 +92,11 @@ def _clip_norm2(x: float, y: float, limit: float) -> tuple[float, float]:
         s = limit / n
         return x * s, y * s
     return x, y
+
+
+def _ival(x: float) -> int:
+    """int() of a command parameter; NaN / inf ("unused") become 0."""
+    return int(round(x)) if math.isfinite(x) else 0
 
 
 def _clip(x: float, lo: float, hi: float) -> float:
@@ -297,7 +304,7 @@ class Vehicle:
         self.statustexts: list[tuple[float, int, str]] = []
         self.stats: dict[str, int] = {k: 0 for k in (
             "rx_datagrams", "rx_messages", "rx_bad", "rx_bad_signature", "rx_other_system", "rx_other_component",
-            "rx_ignored", "rx_setpoints", "rx_setpoints_rejected", "commands", "tx_messages")}
+            "rx_ignored", "rx_errors", "rx_setpoints", "rx_setpoints_rejected", "commands", "tx_messages")}
         self.mode_log: list[tuple[float, str]] = [(now, px4.mode_name(self.mode))]
         t0 = now
         for link in self.links:
@@ -398,7 +405,11 @@ class Vehicle:
             self.stats["rx_messages"] += 1
             if lk.partner is None:
                 lk.partner = addr
-            self._handle(link, m, now)
+            try:
+                self._handle(link, m, now)
+            except Exception:  # a malformed request must never stop the vehicle
+                log.exception("system %d: error handling %s", self.sysid, m.get_type())
+                self.stats["rx_errors"] += 1
 
     def _for_me(self, target_system: int) -> bool:
         if target_system in (0, self.sysid):
@@ -491,7 +502,7 @@ class Vehicle:
     def _command(self, link: int, m: Any, cmd: int, p: tuple, now: float) -> None:
         self.stats["commands"] += 1
         comp = m.target_component
-        if cmd in CAMERA_COMMANDS or (cmd == _ML.MAV_CMD_REQUEST_MESSAGE and int(p[0]) in CAMERA_MESSAGES):
+        if cmd in CAMERA_COMMANDS or (cmd == _ML.MAV_CMD_REQUEST_MESSAGE and _ival(p[0]) in CAMERA_MESSAGES):
             if comp in (0, CAMERA_COMPONENT):
                 self._ack(link, m, cmd, self._camera_command(link, cmd, p, now), camera=True)
             elif comp == AUTOPILOT_COMPONENT:
@@ -521,16 +532,16 @@ class Vehicle:
         if cmd == ML.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             return self._request_mode(px4.RTL, now)
         if cmd == ML.MAV_CMD_DO_SET_MODE:
-            if not int(p[0]) & ML.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            if not _ival(p[0]) & ML.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 return ML.MAV_RESULT_UNSUPPORTED
-            main, sub = int(p[1]), int(p[2])
+            main, sub = _ival(p[1]), _ival(p[2])
             return self._request_mode((main, sub if main == px4.MAIN_AUTO else 0), now)
         if cmd == ML.MAV_CMD_DO_CHANGE_SPEED:
-            if p[1] > 0:
+            if math.isfinite(p[1]) and p[1] > 0:
                 self.cruise_speed = float(p[1])
             return ML.MAV_RESULT_ACCEPTED
         if cmd == ML.MAV_CMD_SET_MESSAGE_INTERVAL:
-            mid, iv = int(p[0]), p[1]
+            mid, iv = _ival(p[0]), (p[1] if math.isfinite(p[1]) else 0.0)
             lk = self.links[link]
             if mid not in self._builders():
                 return ML.MAV_RESULT_DENIED
@@ -547,13 +558,13 @@ class Vehicle:
                     lk.next_due[mid] = now
             return ML.MAV_RESULT_ACCEPTED
         if cmd == ML.MAV_CMD_GET_MESSAGE_INTERVAL:
-            mid = int(p[0])
+            mid = _ival(p[0])
             iv = self.links[link].intervals.get(mid)
             us = -1 if mid not in self._builders() else (0 if iv is None else int(iv * 1e6))
             self._emit(link, self.links[link].mav.message_interval_encode(mid, us))
             return ML.MAV_RESULT_ACCEPTED
         if cmd == ML.MAV_CMD_REQUEST_MESSAGE:
-            return self._send_requested(link, int(p[0]), now)
+            return self._send_requested(link, _ival(p[0]), now)
         if cmd == ML.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             return self._send_requested(link, ML.MAVLINK_MSG_ID_AUTOPILOT_VERSION, now)
         if cmd == ML.MAV_CMD_GET_HOME_POSITION:
@@ -561,7 +572,7 @@ class Vehicle:
         return ML.MAV_RESULT_UNSUPPORTED
 
     def _arm_command(self, p: tuple, now: float) -> int:
-        forced = int(round(p[1])) == 21196
+        forced = _ival(p[1]) == 21196
         if p[0] >= 0.5:
             if self.armed:
                 return _ML.MAV_RESULT_ACCEPTED
@@ -633,7 +644,7 @@ class Vehicle:
     def _camera_command(self, link: int, cmd: int, p: tuple, now: float) -> int:
         ML = _ML
         if cmd == ML.MAV_CMD_IMAGE_START_CAPTURE:
-            interval, total, seq = float(p[1]), int(p[2]), int(p[3])
+            interval, total, seq = (p[1] if math.isfinite(p[1]) else 0.0), _ival(p[2]), _ival(p[3])
             if interval < 0 or total < 0:
                 return ML.MAV_RESULT_DENIED
             if total == 1 and seq > 0 and seq == self._capture_seq:
@@ -655,7 +666,7 @@ class Vehicle:
                ML.MAV_CMD_REQUEST_STORAGE_INFORMATION: ML.MAVLINK_MSG_ID_STORAGE_INFORMATION,
                ML.MAV_CMD_REQUEST_CAMERA_CAPTURE_STATUS: ML.MAVLINK_MSG_ID_CAMERA_CAPTURE_STATUS}.get(cmd)
         if mid is None:  # MAV_CMD_REQUEST_MESSAGE
-            mid = int(p[0])
+            mid = _ival(p[0])
         self._emit(link, self._camera_message(self.links[link], mid, now), camera=True)
         return ML.MAV_RESULT_ACCEPTED
 
