@@ -27,7 +27,7 @@ Entity tree (region frame: east-north-up metres, z up)::
     /world/region                        LineStrips3D: the region outline (static)
     /world/density                       Mesh3D: phi as colours over Q (static)
     /world/agents                        Points3D with labels          [step, time]
-    /world/agents/fov                    LineStrips3D: FOV circles     [step, time]
+    /world/agents/fov                    Ellipsoids3D: flat translucent FOV discs [step, time]
     /world/cells                         LineStrips3D: second-order cells, colour per pair
     /world/trajectories                  LineStrips3D: one segment per agent and step
                                          (the blueprint shows its whole history)
@@ -98,7 +98,6 @@ _VIRIDIS = np.array(
     dtype=float,
 )
 _MAP_Z = 0.0  # plan agents sit on the map plane; flights carry their own altitude
-_CIRCLE = np.linspace(0.0, 2.0 * np.pi, 49)
 _VEHICLE_FLUSH_ROWS = 20  # ~1 s at the 20 Hz fleet rate
 _VEHICLE_FLUSH_SECONDS = 1.0
 
@@ -140,7 +139,10 @@ def add_args(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
     rr.script_add_args(group)  # type: ignore[arg-type]  # an argument group has add_argument too
     group.add_argument("--no-rrd", action="store_true", help="don't write the default .rrd file")
     group.add_argument(
-        "--runs-dir", default="runs", metavar="DIR", help="folder for the default recording (default: runs)"
+        "--runs-dir",
+        default=os.environ.get("COVPHOTO_RUNS_DIR", "runs"),
+        metavar="DIR",
+        help="folder for the default recording (default: $COVPHOTO_RUNS_DIR or runs)",
     )
 
 
@@ -245,6 +247,7 @@ def blueprint(
     cameras: Sequence[str] = (),
     reconstructions: Sequence[str] = (),
     has_vehicles: bool = True,
+    has_events: bool = True,
     has_table: bool = False,
     timeline: str = "step",
 ) -> Any:
@@ -260,6 +263,8 @@ def blueprint(
         Names under ``/reconstruction`` that exist (a 3D view is added if any).
     has_vehicles
         Whether to show the per-vehicle plots.
+    has_events
+        Whether to show the event log (else the ``/run`` command line).
     has_table
         Whether to show the ``/comparison`` document.
     timeline
@@ -280,7 +285,7 @@ def blueprint(
         xmin, ymin, xmax, ymax = (float(v) for v in region_bounds)
         cx, cy, span = (xmin + xmax) / 2, (ymin + ymax) / 2, max(xmax - xmin, ymax - ymin)
         eye = rrb.EyeControls3D(
-            position=[cx, cy - 0.35 * span, 1.9 * span], look_target=[cx, cy, 0.0], eye_up=[0.0, 0.0, 1.0]
+            position=[cx, cy - 0.2 * span, 1.35 * span], look_target=[cx, cy, 0.0], eye_up=[0.0, 0.0, 1.0]
         )
     map_view = rrb.Spatial3DView(
         origin="/world",
@@ -289,7 +294,10 @@ def blueprint(
         eye_controls=eye,
         overrides={"/world/trajectories": rrb.VisibleTimeRanges(forever)},
     )
-    right: list[Any] = [rrb.TimeSeriesView(origin="/costs", name="Costs H_h, H_g, H_g/beta^2")]
+    right: list[Any] = [
+        rrb.TimeSeriesView(origin="/costs", contents=["/costs/H_h", "/costs/H_g"], name="Costs H_h, H_g"),
+        rrb.TimeSeriesView(origin="/costs", contents="/costs/upper", name="Lemma 2 bound H_g / beta^2"),
+    ]
     if has_vehicles:
         right.append(
             rrb.Tabs(
@@ -299,7 +307,10 @@ def blueprint(
                 ),
             )
         )
-    right.append(rrb.TextLogView(origin="/events", name="Events"))
+    if has_events:
+        right.append(rrb.TextLogView(origin="/events", name="Events"))
+    else:
+        right.append(rrb.TextDocumentView(origin="/run", name="Run"))
     tabs: list[Any] = []
     if cameras:
         tabs.append(
@@ -407,6 +418,7 @@ class Recorder:
         self._clouds: list[str] = []
         self._table = False
         self._has_vehicles = False
+        self._has_events = False
         self._closed = False
         if stream is not None:
             stream.log("/world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
@@ -542,9 +554,18 @@ class Recorder:
             rr.Points3D(P, colors=colours, radii=[0.025], labels=list(labels) if labels else [str(k) for k in range(n)]),
         )
         if radius is not None:
-            circle = np.column_stack([np.cos(_CIRCLE), np.sin(_CIRCLE), np.zeros_like(_CIRCLE)]) * float(radius)
-            strips = P[:, None, :] + circle[None, :, :].astype(np.float32)
-            s.log("/world/agents/fov", rr.LineStrips3D(strips, colors=colours, radii=[0.003]))
+            # A flat ellipsoid per agent: a translucent disc, a few bytes each (a circle polyline is ~50x more).
+            r = float(radius)
+            s.log(
+                "/world/agents/fov",
+                rr.Ellipsoids3D(
+                    centers=P,
+                    half_sizes=[[r, r, 1e-3]] * n,
+                    colors=np.column_stack([colours, np.full(n, 40, dtype=np.uint8)]),
+                    line_radii=[0.002],
+                    fill_mode=rr.components.FillMode.TransparentFillMajorWireframe,
+                ),
+            )
         if cells is not None:
             pairs = sorted(cells)
             s.log(
@@ -713,6 +734,7 @@ class Recorder:
             path += f"/{entity_id(vehicle)}"
         self._set_time(step, time)
         self.stream.log(path, self._rr.TextLog(str(text), level=level))
+        self._has_events = True
 
     # -- images, reconstruction, tables ---------------------------------------------------------
 
@@ -828,6 +850,7 @@ class Recorder:
                 cameras=self._cameras,
                 reconstructions=self._clouds,
                 has_vehicles=self._has_vehicles,
+                has_events=self._has_events,
                 has_table=self._table,
                 timeline="time" if self._has_vehicles else "step",
             ),
@@ -875,8 +898,65 @@ class Recorder:
         self.stream.disconnect()
         return self.path
 
+    def log_plan(
+        self,
+        positions: np.ndarray,
+        costs: Mapping[str, np.ndarray],
+        radius: float,
+        cells: Mapping[int, Mapping[tuple[int, int], np.ndarray]] | None = None,
+    ) -> None:
+        """Log a whole planned trajectory: agents, FOV, trajectories per step, cost curves as columns.
+
+        Parameters
+        ----------
+        positions
+            (T, n, 2) positions, ``positions[0]`` the start.
+        costs
+            ``{"H_h": (T,), "H_g": (T,), "upper": (T,)}``.
+        radius
+            FOV radius r.
+        cells
+            ``{step: {(i, j): polygon}}`` for the steps whose cells were computed.
+        """
+        if not self.enabled:
+            return
+        cells = cells or {}
+        for k, P in enumerate(np.asarray(positions)):
+            self.log_step(k, P, cells=cells.get(k), radius=radius)
+        self.log_steps(np.arange(len(positions)), costs)
+
     def __enter__(self) -> Recorder:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def record_plan(rec: Recorder, cov: Any, res: Any, *, cells: int = 40) -> None:
+    """Record a ``covphoto.plan`` run: region, density, every step, cells at about ``cells`` steps.
+
+    Parameters
+    ----------
+    rec
+        The recorder.
+    cov
+        The ``Coverage`` planned on.
+    res
+        Its ``PlanResult``.
+    cells
+        How many steps get their second-order cells drawn (they cost one
+        ``Coverage.cells`` call each); the first and last always do.
+    """
+    if not rec.enabled:
+        return
+    T = len(res.positions)
+    every = max(1, -(-T // max(cells, 1)))
+    chosen = sorted(set(range(0, T, every)) | {T - 1})
+    rec.log_region(cov.region.vertices)
+    rec.log_density(cov.density, cov.region)
+    rec.log_plan(
+        res.positions,
+        {"H_h": res.H_h, "H_g": res.H_g, "upper": res.upper},
+        cov.radius,
+        cells={k: cov.cells(res.positions[k]) for k in chosen},
+    )
