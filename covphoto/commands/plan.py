@@ -29,6 +29,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-speed", type=float, default=None, help="per-agent speed limit in m/s")
     parser.add_argument("--resolution", type=int, default=None, help="quadrature pixels along Q's longer side (default 150)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    from covphoto import recording
+
+    recording.add_args(parser)
 
 
 def build_problem(args: argparse.Namespace):
@@ -126,6 +129,10 @@ def run(args: argparse.Namespace) -> int:
     if bar is not None:
         bar.close()
     out = summary(cov, res, args.seed)
+    from covphoto import recording
+
+    with recording.open(args, "covphoto", "plan") as rec:
+        recording.record_plan(rec, cov, res)
     if args.json:
         print(json.dumps(out))
     else:
