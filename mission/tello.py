@@ -49,7 +49,8 @@ from mission.vehicle import CaptureRecord, CommandDenied, Phase, Vehicle, Vehicl
 
 log = logging.getLogger(__name__)
 
-TAKEOFF_REPLY_TIMEOUT = 20.0  # s: "takeoff" answers once it hovers
+TAKEOFF_REPLY_S = 10.0  # s: "takeoff" answers once it hovers (a few seconds)
+LAND_REPLY_S = 8.0  # s: "land" answers on the ground
 KEEPALIVE_S = 5.0  # well inside the SDK's 15 s auto-land
 
 
@@ -114,6 +115,8 @@ class TelloVehicle(Vehicle):
         Reply timeout and resends for commands that are safe to resend.
     min_battery : float
         Fraction below which :meth:`arm` refuses.
+    lost_link_s : float
+        Seconds without state after which the drone counts as lost (see :meth:`_lost_link`).
     """
 
     def __init__(
@@ -132,8 +135,9 @@ class TelloVehicle(Vehicle):
         state_timeout: float = 1.5,
         pose_timeout: float = 1.0,
         command_timeout: float = 1.0,
-        retries: int = 2,
+        retries: int = 3,
         min_battery: float = 0.15,
+        lost_link_s: float = 3.0,
     ) -> None:
         if not 0 < keepalive_s < 15.0:
             raise ValueError("keepalive_s must be inside the SDK's 15 s auto-land")
@@ -152,6 +156,9 @@ class TelloVehicle(Vehicle):
         self.command_timeout = command_timeout
         self.retries = retries
         self.min_battery = min_battery
+        self.lost_link_s = lost_link_s
+        self._blind_lands = 0
+        self._next_blind = 0.0
         self._lock = threading.Lock()
         self._setpoint = np.zeros(2)
         self._mode = "ground"
@@ -247,7 +254,7 @@ class TelloVehicle(Vehicle):
             texts = tuple(self._texts)
         phase = {
             "ground": Phase.ON_GROUND, "takeoff": Phase.TAKING_OFF, "hover": Phase.HOLDING, "rc": Phase.VELOCITY,
-            "land": Phase.LANDING, "return": Phase.RETURNING, "climb": Phase.IN_AIR,
+            "land": Phase.LANDING, "return": Phase.RETURNING, "climb": Phase.IN_AIR, "lost": Phase.UNKNOWN,
         }.get(mode, Phase.UNKNOWN)
         return VehicleState(
             name=self.name, connected=age <= self.state_timeout, heartbeat_age=age, armed=armed, mode=mode,
@@ -336,18 +343,7 @@ class TelloVehicle(Vehicle):
         with self._lock:
             self._flying = True
         try:
-            try:
-                self._command("takeoff", timeout=min(timeout, TAKEOFF_REPLY_TIMEOUT), retries=0)
-            except VehicleTimeout:
-                # the reply may be lost while the drone climbs: believe the state stream, never take off twice
-                if not wait_until(self.clock, lambda: (self.channel.state or _NOSTATE).h >= 30,
-                                  max(0.1, deadline - self.clock.now())):
-                    raise
-                self._note("take-off reply lost; the state stream shows it airborne")
-            except CommandDenied:
-                with self._lock:
-                    self._flying = False
-                raise
+            self._takeoff_once(deadline)
             self._climb_to(altitude, deadline)
         except VehicleError:
             self._end("hover" if self._flying else "ground")
@@ -355,22 +351,49 @@ class TelloVehicle(Vehicle):
         self._end("hover")
         self._note(f"holding at {self._altitude():.2f} m")
 
+    def _takeoff_once(self, deadline: float) -> None:
+        """Send ``takeoff`` until the state stream shows it airborne; never take off twice."""
+        airborne = lambda: (self.channel.state or _NOSTATE).h >= 30  # noqa: E731
+        while True:
+            try:
+                self._command("takeoff", timeout=max(0.5, min(TAKEOFF_REPLY_S, deadline - self.clock.now())), retries=0)
+                return
+            except CommandDenied:
+                if airborne():  # a resend reached a drone already in the air
+                    return
+                with self._lock:
+                    self._flying = False
+                raise
+            except VehicleTimeout:
+                st = self.channel.state
+                if airborne():
+                    self._note("take-off reply lost; the state stream shows it airborne")
+                    return
+                if st is not None and st.h > 2:  # climbing: the reply is what got lost
+                    if wait_until(self.clock, airborne, max(0.1, deadline - self.clock.now())):
+                        return
+                if self.clock.now() >= deadline:
+                    raise
+                self._note("no reply to 'takeoff' and still on the ground: sending it again")
+
     def _climb_to(self, altitude: float, deadline: float) -> None:
         with self._lock:
             self._mode = "climb"
-        for _ in range(3):
+        for _ in range(4):
             diff = altitude - self._altitude()
             if abs(diff) < 0.2:
                 break
             cm = int(min(500, max(20, round(abs(diff) * 100))))
             word = "up" if diff > 0 else "down"
-            before = self._altitude()
+            expect = cm / 100.0 / 0.5 + 3.0  # at the SDK's slowest default move speed, plus margin
             try:
-                self._command(f"{word} {cm}", timeout=max(1.0, cm / 100.0 / 0.5 + 3.0), retries=0)
-            except VehicleTimeout:
-                if not wait_until(self.clock, lambda: abs(self._altitude() - before) >= 0.5 * cm / 100.0,
-                                  max(0.1, deadline - self.clock.now())):
-                    raise
+                self._command(f"{word} {cm}", timeout=max(1.0, min(expect, deadline - self.clock.now())), retries=0)
+            except VehicleError as exc:
+                # lost reply (motion probably done or under way) or "busy": let it settle, then re-measure
+                self._note(f"'{word} {cm}' not confirmed ({exc}); re-measuring")
+                self.clock.sleep(1.0)
+            if self.clock.now() >= deadline:
+                break
         # the last few centimetres with the throttle stick
         while abs(altitude - self._altitude()) > 0.05:
             if self.clock.now() >= deadline:
@@ -423,19 +446,20 @@ class TelloVehicle(Vehicle):
         self._note("landing")
         self.channel.send_nowait("rc 0 0 0 0")
         self._begin("land")
+        on_ground = lambda: (self.channel.state_age() < self.state_timeout  # noqa: E731
+                             and (self.channel.state or _NOSTATE).h <= 0)
         try:
             while True:
                 try:
-                    self._command("land", timeout=max(0.5, min(15.0, deadline - self.clock.now())), retries=0)
+                    self._command("land", timeout=max(0.5, min(LAND_REPLY_S, deadline - self.clock.now())), retries=0)
                     break
-                except VehicleTimeout:
-                    # lost reply or a drone that stops answering: on the ground already?
-                    st = self.channel.state
-                    if st is not None and st.h <= 0 and self.channel.state_age() < self.state_timeout:
+                except VehicleError as exc:
+                    # lost reply, or a resend refused by a drone already down: believe the state stream
+                    if on_ground():
                         break
                     if self.clock.now() >= deadline:
                         raise
-                    self._note("no reply to 'land', sending it again")
+                    self._note(f"'land' not confirmed ({exc}); sending it again")
         except VehicleError:
             self._end("land")
             raise
@@ -498,7 +522,9 @@ class TelloVehicle(Vehicle):
             with self._lock:
                 streaming, busy, flying = self._streaming, self._busy, self._flying
                 sp = self._setpoint.copy()
-            if streaming and not busy:
+            if flying and self.channel.state_age() > self.lost_link_s:
+                self._lost_link()
+            elif streaming and not busy:
                 heading = self.heading()
                 if heading is None:
                     a = b = 0  # no heading, no rotation: hover rather than fly a guess
@@ -517,6 +543,32 @@ class TelloVehicle(Vehicle):
                 delay = 0.0
             if delay > 0:
                 self._closed.wait(delay)
+
+    def _lost_link(self) -> None:
+        """No state for ``lost_link_s``: stop the stream and keep-alive, send ``land`` blind a few times.
+
+        A drone we cannot hear may still hear us (a one-way link): it lands on
+        the blind ``land``; if it hears nothing either, the silence lets its own
+        15 s auto-land take over.  Either way no keep-alive holds it up.
+        """
+        now = self.clock.now()
+        with self._lock:
+            if self._mode != "lost":
+                self._streaming = False
+                self._mode = "lost"
+                self._blind_lands = 0
+                self._next_blind = now
+            if self._blind_lands >= 5 or now < self._next_blind:
+                return
+            self._blind_lands += 1
+            self._next_blind = now + 1.0
+        if self._blind_lands == 1:
+            self._note(f"no state for {self.channel.state_age():.1f} s: stream stopped, sending 'land' blind")
+        self.channel.send_nowait("land")
+        if self.channel.state_age() > 15.0:
+            # its own auto-land has certainly acted by now: nothing flies on our account
+            with self._lock:
+                self._flying = self._armed = False
 
     # -- camera -----------------------------------------------------------------------------
 
@@ -620,6 +672,7 @@ def make_tello_fleet(
     options: Mapping[str, Any] | None = None,
     clock: Clock | None = None,
     capture_dir: str | os.PathLike | None = None,
+    stream_rate_hz: float = 20.0,
 ) -> TelloFleet:
     """Build the Tello fleet of a mission file (``covphoto fly --backend tello``).
 
@@ -671,8 +724,24 @@ def make_tello_fleet(
             ch, pose, start=starts[name], heading=math.radians(float(opt.get("heading_deg", 90.0))),
             top_speed=float(opt.get("top_speed", 1.0)), camera=bool(opt.get("camera", True)),
             capture_dir=capture_dir, clock=clock, keepalive_s=float(opt.get("keepalive_s", KEEPALIVE_S)),
+            stream_rate_hz=stream_rate_hz,
         ))
     return TelloFleet(link, pose, out)
 
 
-__all__ = ["TelloVehicle", "TelloFleet", "make_tello_fleet", "rc_from_velocity", "parse_address", "TelloError"]
+def open_tello_vehicles(cfg: Any, clock: Clock, *, stream_rate_hz: float | None = None,
+                        capture_dir: str | os.PathLike | None = None) -> tuple[list[Vehicle], Any]:
+    """The hook for ``mission.backends.open_vehicles`` when ``cfg.backend == "tello"``.
+
+    Same contract as the MAVLink backends: the vehicles of ``cfg.vehicles`` and
+    a function that closes them and their shared link.  Tello options come
+    from the mission file's ``[tello]`` table (``cfg.extra["tello"]``, see
+    :func:`make_tello_fleet`).
+    """
+    opts = dict((getattr(cfg, "extra", None) or {}).get("tello", {}))
+    fleet = make_tello_fleet(cfg.vehicles, opts, clock=clock, capture_dir=capture_dir or opts.get("capture_dir"),
+                             stream_rate_hz=stream_rate_hz or 20.0)
+    return list(fleet.vehicles), fleet.close
+
+
+__all__ = ["open_tello_vehicles", "TelloVehicle", "TelloFleet", "make_tello_fleet", "rc_from_velocity", "parse_address", "TelloError"]

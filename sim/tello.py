@@ -532,7 +532,8 @@ class TelloEmulator:
         self.renderer = renderer
         self.fps = fps
         self.physics_rate = physics_rate
-        self.rng = np.random.default_rng(seed)
+        # one seeded stream per drone: its faults do not depend on the others' timing
+        self._rngs = [np.random.default_rng([seed, i]) for i in range(len(self.drones))]
         self._lock = threading.Lock()
         self._socks: list[socket.socket] = []
         self._client: list[str | None] = [None] * len(self.drones)
@@ -586,11 +587,12 @@ class TelloEmulator:
         d = self.drones[i]
         if d.faults.silent:
             return
-        if d.faults.drop_reply and self.rng.random() < d.faults.drop_reply:
+        rng = self._rngs[i]
+        if d.faults.drop_reply and rng.random() < d.faults.drop_reply:
             return
         data = text.encode()
-        if d.faults.garbage_reply and self.rng.random() < d.faults.garbage_reply:
-            data = bytes(self.rng.integers(0, 256, size=6, dtype=np.uint8))
+        if d.faults.garbage_reply and rng.random() < d.faults.garbage_reply:
+            data = bytes(rng.integers(128, 256, size=6, dtype=np.uint8))  # not valid text
         try:
             self._socks[i].sendto(data, dest)
         except OSError:
