@@ -1,0 +1,215 @@
+"""``covphoto compare``: the paper's photogrammetry experiment (Tables I-IV), end to end.
+
+For one density and one number of agents n: plan the coverage configuration
+(``plan``, refined controller, from the random configuration as the start),
+build the uniform grid and the random configuration of the same n, capture one
+nadir image per agent of the synthetic world (rendered directly, or through the
+simulated MAVLink fleet with ``--fly``), reconstruct each image set with
+pycolmap and print the paper's table: Point Count and Images Discarded per
+configuration, plus each configuration's photogrammetry cost H_h.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from covphoto.errors import InputError
+
+HELP = "plan coverage, grid and random image sets, render/capture them and compare their pycolmap reconstructions"
+
+log = logging.getLogger(__name__)
+
+CONFIGS = ("random", "grid", "coverage")
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    from covphoto.commands.reconstruct import add_recording_args
+
+    parser.add_argument("--density", default="phi1", help="preset (phi1, phi2) or density JSON file (default phi1)")
+    parser.add_argument("--agents", "-n", type=int, default=9, help="number of agents n (default 9)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the random configuration (also the planner's start) and of the "
+                             "reconstruction (default 0)")
+    parser.add_argument("--world-seed", type=int, default=0, help="seed of the synthetic world (default 0)")
+    parser.add_argument("--radius", type=float, default=0.5, help="FOV radius r (m, default 0.5)")
+    parser.add_argument("--altitude", type=float, default=1.0, help="flight altitude (m, default 1.0)")
+    parser.add_argument("--size", type=int, default=800, help="image width and height in pixels (default 800)")
+    parser.add_argument("--controller", choices=("refined", "paper"), default="refined",
+                        help="planner for the coverage configuration (default refined)")
+    parser.add_argument("--steps", type=int, default=3000, help="planner step budget (default 3000)")
+    parser.add_argument("--fly", action="store_true",
+                        help="capture through the simulated MAVLink fleet instead of rendering directly")
+    parser.add_argument("--out", metavar="DIR", help="folder for the image sets and models "
+                                                     "(default runs/compare-<density>-n<N>)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    add_recording_args(parser)
+
+
+class _Progress:
+    """A tqdm bar on stderr when it is a terminal, else nothing."""
+
+    def __init__(self, total: int, enabled: bool):
+        self.bar = None
+        if enabled and sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc="compare", unit="step", file=sys.stderr, leave=False)
+
+    def step(self, k: int = 1, what: str | None = None) -> None:
+        if self.bar is not None:
+            if what:
+                self.bar.set_postfix_str(what)
+            self.bar.update(k)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def table_markdown(results: dict[str, dict[str, Any]], title: str) -> str:
+    """The paper's table layout (plus H_h) as markdown."""
+    head = "| " + title + " | " + " | ".join(c.capitalize() for c in CONFIGS) + " |"
+    sep = "|---|" + "---:|" * len(CONFIGS)
+    rows = [
+        "| Point Count | " + " | ".join(str(results[c]["points"]) for c in CONFIGS) + " |",
+        "| Images Discarded | " + " | ".join(str(results[c]["discarded"]) for c in CONFIGS) + " |",
+        "| H_h | " + " | ".join(f"{results[c]['H_h']:.4f}" for c in CONFIGS) + " |",
+    ]
+    return "\n".join([head, sep, *rows])
+
+
+def _render_sets(world: Any, camera: Any, configs: dict[str, np.ndarray], out: Path, altitude: float,
+                 progress: _Progress) -> dict[str, Path]:
+    from sim.camera import capture_set, make_renderer
+
+    renderer = make_renderer(world, camera)
+    dirs = {}
+    for name, P in configs.items():
+        d = out / name
+        if d.exists():
+            for f in d.iterdir():
+                if f.is_file():
+                    f.unlink()
+        capture_set(renderer, P, str(d), altitude=altitude, prefix=name)
+        dirs[name] = d
+        progress.step(len(P), f"rendered {name}")
+    return dirs
+
+
+def run(args: argparse.Namespace) -> int:
+    from covphoto import Coverage, Region, grid_configuration, plan, random_configuration
+    from covphoto.commands.density import load_density
+    from covphoto.commands.reconstruct import open_recording
+    from covphoto.photogrammetry import load_points, reconstruct
+
+    if args.agents < 2:
+        raise InputError(f"--agents must be >= 2, got {args.agents}")
+    if not args.radius > 0:
+        raise InputError(f"--radius must be > 0, got {args.radius}")
+    if not args.altitude > 0.2:
+        raise InputError(f"--altitude must be above the objects (> 0.2 m), got {args.altitude}")
+    if args.size < 64:
+        raise InputError(f"--size must be >= 64 pixels, got {args.size}")
+    phi = load_density(args.density)
+    label = Path(args.density).stem if Path(args.density).suffix else args.density
+    out = Path(args.out) if args.out else Path("runs") / f"compare-{label}-n{args.agents}"
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+
+    region = Region.rectangle(0.0, 0.0, 1.5, 1.5)
+    cov = Coverage(region, phi, radius=args.radius)
+    n = args.agents
+    progress = _Progress(args.steps + 3 * n + 3, enabled=not args.json)
+
+    random_P = random_configuration(region, n, seed=args.seed)
+    grid_P = grid_configuration(region, n)
+    done = [0]
+
+    def on_step(step: int, hh: float, hg: float) -> None:
+        progress.step(1, f"plan H_h={hh:.4f}")
+        done[0] += 1
+
+    t0 = time.perf_counter()
+    res = plan(cov, random_P, controller=args.controller, max_steps=args.steps, progress=on_step)
+    progress.step(max(args.steps - done[0], 0))
+    t_plan = time.perf_counter() - t0
+    configs = {"random": random_P, "grid": grid_P, "coverage": res.final}
+    log.info("planned in %.1f s (%d steps, converged=%s)", t_plan, res.steps, res.converged)
+
+    from sim.camera import Camera
+    from sim.world import generate_world
+
+    world = generate_world(phi, bounds=region.bounds, seed=args.world_seed)
+    # the footprint's inscribed circle is the FOV disc of radius r at the flight altitude
+    camera = Camera(width=args.size, height=args.size, altitude=args.altitude, radius=args.radius)
+    t0 = time.perf_counter()
+    if args.fly:
+        dirs = _fly_sets(world, camera, configs, out, args.altitude, progress)
+    else:
+        dirs = _render_sets(world, camera, configs, out, args.altitude, progress)
+    t_capture = time.perf_counter() - t0
+
+    results: dict[str, dict[str, Any]] = {}
+    rec = open_recording(args, "compare")
+    t0 = time.perf_counter()
+    for name in CONFIGS:
+        r = reconstruct(dirs[name], out / "colmap" / name, camera_params=camera.colmap_params, seed=args.seed,
+                        num_threads=2)
+        progress.step(1, f"reconstructed {name}")
+        if r.message:
+            log.warning("%s: %s", name, r.message)
+        results[name] = {
+            "positions": np.asarray(configs[name]).round(6).tolist(),
+            "H_h": float(cov.evaluate(configs[name]).H_h),
+            "points": r.points,
+            "registered": r.registered,
+            "discarded": r.discarded,
+            "discarded_images": list(r.discarded_images),
+            "models": [{"registered": m.registered, "points": m.points} for m in r.models],
+            "mean_reprojection_error": r.to_dict()["mean_reprojection_error"],
+            "reconstruct_seconds": round(r.wall_time, 3),
+            "image_dir": str(dirs[name]),
+            "ply": r.ply,
+        }
+        if rec is not None and r.points:
+            xyz, rgb, centres = load_points(out / "colmap" / name)
+            rec.log_point_cloud(xyz, rgb, centres, name=name)
+    t_recon = time.perf_counter() - t0
+    progress.close()
+    title = f"{label}, n={n}"
+    table = table_markdown(results, title)
+    if rec is not None:
+        rec.log_table(table)
+        rec.close()
+    summary = {
+        "density": label, "agents": n, "seed": args.seed, "world_seed": args.world_seed,
+        "radius": args.radius, "altitude": args.altitude, "image_size": args.size,
+        "camera": {"model": "PINHOLE", "params": list(camera.params)},
+        "world_objects": len(world.objects), "captured_by": "fleet" if args.fly else "renderer",
+        "plan": {"controller": args.controller, "steps": res.steps, "converged": bool(res.converged)},
+        "seconds": {"plan": round(t_plan, 2), "capture": round(t_capture, 2), "reconstruct": round(t_recon, 2),
+                    "total": round(time.perf_counter() - t_start, 2)},
+        "out": str(out),
+        "configs": results,
+    }
+    (out / "compare.json").write_text(json.dumps(summary, indent=1) + "\n")
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(table)
+        print(f"\nimages and models under {out} ({summary['seconds']['total']:.0f} s)")
+    return 0
+
+
+def _fly_sets(world: Any, camera: Any, configs: dict[str, np.ndarray], out: Path, altitude: float,
+              progress: _Progress) -> dict[str, Path]:
+    """Capture each configuration through the simulated MAVLink fleet (issues 3 and 4)."""
+    raise InputError("--fly: capture through the simulated fleet is not wired in yet; run without --fly")
