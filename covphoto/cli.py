@@ -29,6 +29,7 @@ COMMANDS: dict[str, str] = {
     "fly": "mission.fly",
     "agent": "mission.agent",
     "sim": "sim.cli",
+    "sim-tello": "sim.tello_cli",
     "inspect": "covphoto.commands.inspect",
 }
 

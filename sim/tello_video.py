@@ -157,3 +157,22 @@ class H264Encoder:
 def chunks(data: bytes, size: int = VIDEO_CHUNK) -> list[bytes]:
     """Cut a byte stream into datagrams of at most ``size`` bytes."""
     return [data[i : i + size] for i in range(0, len(data), size)]
+
+
+def world_renderer(phi: object, bounds: tuple[float, float, float, float], size: tuple[int, int] = (320, 240),
+                   altitude: float = 1.0, radius: float = 0.5, seed: int = 0) -> Renderer:
+    """The synthetic world's camera (``sim.world`` + ``sim.camera``) as a Tello view.
+
+    ``sim.camera`` takes yaw clockwise from north; the Tello emulator's heading
+    is counter-clockwise from east: converted here, in one place.
+    """
+    from sim.camera import Camera, make_renderer
+    from sim.world import generate_world
+
+    world = generate_world(phi, bounds, seed=seed)
+    render = make_renderer(world, Camera(width=size[0], height=size[1], altitude=altitude, radius=radius))
+
+    def view(east: float, north: float, alt: float, heading: float) -> np.ndarray:
+        return render(east, north, alt, math.pi / 2 - heading)
+
+    return view
