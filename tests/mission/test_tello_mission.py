@@ -1,0 +1,139 @@
+"""Three emulated Tellos flown through a whole coverage mission by the fleet loop.
+
+The fleet loop (``mission.fleet.Fleet``) and the Tello backend hook
+(``mission.tello.open_tello_vehicles``) are the code ``covphoto fly --backend
+tello`` runs; the drones are ``sim.tello`` emulators on loopback, positions come
+from the mission pads in their state streams, photos from their H.264 video.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from covphoto import Region
+from mission.clock import MonotonicClock
+from mission.config import VehicleConfig, build_coverage, default_mission
+from mission.fleet import Fleet
+from mission.tello import open_tello_vehicles
+from sim.tello import EmulatedTello, Faults, TelloEmulator, grid_pads
+from sim.tello_video import FloorRenderer
+
+BOUNDS = (0.0, 0.0, 1.5, 1.5)
+STARTS = [(0.3, 0.3), (1.2, 0.3), (0.75, 1.2)]
+
+
+def _mission(emu: TelloEmulator, pads, tmp_path, timeout: float = 40.0):
+    cfg = default_mission().with_overrides(altitude=1.0, converge_timeout_s=timeout)
+    vehicles = tuple(VehicleConfig(connect=f"tello://{h}:{p}", name=f"tello{k + 1}", home_offset=STARTS[k])
+                     for k, (h, p) in enumerate(emu.addresses))
+    tello = {"pose": "pads", "pads": [[p.id, p.east, p.north, math.degrees(p.heading)] for p in pads],
+             "bind": "127.0.0.1", "command_port": 0, "state_port": 0, "video_port": 0,
+             "capture_dir": str(tmp_path / "captures")}
+    return dataclasses.replace(cfg, backend="tello", vehicles=vehicles, extra={"tello": tello})
+
+
+def _emulator(faults=None, camera=True):
+    pads = grid_pads(BOUNDS)
+    drones = [EmulatedTello(east=e, north=n, pads=pads, index=k, faults=(faults or {}).get(k, Faults()))
+              for k, (e, n) in enumerate(STARTS)]
+    renderer = FloorRenderer(BOUNDS, pads=[(p.id, p.east, p.north, p.heading) for p in pads]) if camera else None
+    # state/video ports are given by the adapter with `port` (its sockets are on free ports)
+    emu = TelloEmulator(drones, [("127.0.0.1", 0)] * 3, state_port=9, video_port=9, renderer=renderer, fps=5, seed=1)
+    return emu, drones, pads
+
+
+@pytest.mark.slow
+def test_three_tellos_fly_the_coverage_mission(tmp_path) -> None:
+    emu, drones, pads = _emulator()
+    with emu:
+        cfg = _mission(emu, pads, tmp_path)
+        clock = MonotonicClock()
+        vehicles, close = open_tello_vehicles(cfg, clock)
+        try:
+            coverage = build_coverage(cfg)
+            result = Fleet(vehicles, cfg, coverage, clock=clock).run()
+        finally:
+            close()
+    out = result.to_dict()
+    assert result.converged and result.reason == "converged"
+    final = np.array([result.final[f"tello{k + 1}"] for k in range(3)])
+    # the final configuration: inside Q, apart by the safety filter's d_min + margin, and a far better
+    # coverage than where the drones started
+    assert Region.rectangle(*BOUNDS).contains(final).all()
+    d = np.linalg.norm(final[:, None] - final[None], axis=-1)[np.triu_indices(3, 1)]
+    assert d.min() >= cfg.min_separation + cfg.margin - 0.02
+    assert out["min_separation"] >= cfg.min_separation
+    start_cost = coverage.evaluate(np.array(STARTS)).H_h
+    assert out["costs"]["H_h"] < 0.3 * start_cost
+    # the adapter's pad-derived positions agree with where the emulator really left the drones (cm pads)
+    for k, dr in enumerate(drones):
+        assert np.allclose(final[k], dr.pos[:2], atol=0.03), (k, final[k], dr.pos)
+    # every drone landed on its own land command: no auto-land, no emergency
+    for name, v in out["vehicles"].items():
+        assert v["step"] == "done" and v["landed"], (name, v)
+    for dr in drones:
+        assert dr.takeoffs == 1 and dr.landings == 1
+        assert dr.auto_landings == 0 and dr.emergencies == 0
+        assert dr.altitude == 0.0 and not dr.flying
+    # one photo per drone, from the video stream, at its pose
+    caps = out["captures"]
+    assert len(caps) == 3 and all(c["ok"] for c in caps)
+    for c in caps:
+        assert c["file_url"].startswith("file://")
+        path = c["file_url"][len("file://"):]
+        assert (tmp_path / "captures").as_posix() in path
+        assert c["relative_alt"] == pytest.approx(1.0, abs=0.08)
+    # the rc stream never paused long while flying (20 Hz target)
+    assert out["max_stream_gap_s"] is not None and out["max_stream_gap_s"] < 0.2
+
+
+@pytest.mark.slow
+def test_bad_and_lost_replies_and_a_drone_that_stops_answering(tmp_path) -> None:
+    # every drone loses a fifth of its replies and garbles a tenth; tello3 goes silent mid-flight
+    faults = {k: Faults(drop_reply=0.2, garbage_reply=0.1) for k in range(3)}
+    emu, drones, pads = _emulator(faults, camera=False)
+    silenced_at: list[float] = []
+
+    def on_cycle(info: dict) -> None:
+        if info["t"] >= 2.0 and not silenced_at:
+            drones[2].faults.silent = True
+            silenced_at.append(time.monotonic())
+
+    with emu:
+        cfg = _mission(emu, pads, tmp_path, timeout=30.0)
+        cfg = dataclasses.replace(cfg, extra={"tello": {**cfg.extra["tello"], "camera": False}})
+        clock = MonotonicClock()
+        vehicles, close = open_tello_vehicles(cfg, clock)
+        try:
+            result = Fleet(vehicles, cfg, build_coverage(cfg), clock=clock, on_cycle=on_cycle).run()
+            out = result.to_dict()
+            # the silent drone was dropped; nobody kept it in the air: its own 15 s auto-land takes it down
+            deadline = time.monotonic() + 25.0
+            while drones[2].flying and time.monotonic() < deadline:
+                time.sleep(0.2)
+            stats = [v.channel.stats for v in vehicles]
+        finally:
+            close()
+    assert silenced_at, "the fault was never injected"
+    v = out["vehicles"]
+    assert v["tello3"]["step"] == "dropped"
+    assert "heartbeat" in v["tello3"]["error"]
+    assert set(result.active) == {"tello1", "tello2"}
+    for name in ("tello1", "tello2"):
+        assert v[name]["step"] == "done" and v[name]["landed"], (name, v[name])
+    for dr in drones[:2]:
+        assert dr.takeoffs == 1 and dr.landings == 1 and dr.auto_landings == 0 and dr.emergencies == 0
+        assert dr.altitude == 0.0
+    assert not drones[2].flying and drones[2].auto_landings == 1 and drones[2].emergencies == 0
+    # the faults really happened and were handled by resending
+    assert sum(s["timeouts"] for s in stats) > 0 and sum(s["bad_replies"] for s in stats) > 0
+    # two drones re-covered Q: they ended apart and inside it
+    final = np.array([result.final["tello1"], result.final["tello2"]])
+    assert Region.rectangle(*BOUNDS).contains(final).all()
+    assert np.linalg.norm(final[0] - final[1]) >= cfg.min_separation
