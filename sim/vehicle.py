@@ -21,10 +21,13 @@ Components: the autopilot is component 1, its camera component 100
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 import random
+import struct
 import time
+import types
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -109,6 +112,30 @@ def signing_timestamp(wall_time: float | None = None) -> int:
     return int((t - _SIGNING_EPOCH) * 1e5)
 
 
+def _check_signature(self: Any, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+    """MAVLink 2 signature check, bound onto a pymavlink parser.
+
+    pymavlink's own check records a frame's timestamp before it verifies the
+    signature, so one forged frame with a future timestamp would lock a genuine
+    sender out.  Here the signature is verified first (as the C library does),
+    then the timestamp must be newer than the last one of that stream.
+    """
+    sig = self.signing
+    if hashlib.sha256(sig.secret_key + bytes(msgbuf[:-6])).digest()[:6] != bytes(msgbuf[-6:]):
+        return False
+    lo, hi = struct.unpack("<IH", bytes(msgbuf[-12:-6]))
+    stamp = lo | (hi << 32)
+    key = (msgbuf[-13], src_system, src_component)
+    last = sig.stream_timestamps.get(key)
+    if last is not None and stamp <= last:
+        return False  # replay
+    if last is None and stamp + 60 * 100_000 < sig.timestamp:
+        return False  # a new stream more than a minute in the past
+    sig.stream_timestamps[key] = stamp
+    sig.timestamp = max(sig.timestamp, stamp)
+    return True
+
+
 class Link:
     """One MAVLink channel of a vehicle (one UDP socket in the fleet).
 
@@ -139,6 +166,7 @@ class Link:
                 m.signing.secret_key = signing_key
                 m.signing.link_id = link_id
                 m.signing.timestamp = ts
+            self.parser.check_signature = types.MethodType(_check_signature, self.parser)
             self.mav.signing.sign_outgoing = True
             self.cam.signing.sign_outgoing = True
         rates = px4.STREAM_RATES[kind]
@@ -560,7 +588,7 @@ class Vehicle:
         if cmd == ML.MAV_CMD_GET_MESSAGE_INTERVAL:
             mid = _ival(p[0])
             iv = self.links[link].intervals.get(mid)
-            us = -1 if mid not in self._builders() else (0 if iv is None else int(iv * 1e6))
+            us = -1 if mid not in self._builders() else (0 if iv is None else int(round(iv * 1e6)))
             self._emit(link, self.links[link].mav.message_interval_encode(mid, us))
             return ML.MAV_RESULT_ACCEPTED
         if cmd == ML.MAV_CMD_REQUEST_MESSAGE:
