@@ -132,6 +132,7 @@ class Camera:
             (height, width, 3) uint8 RGB.
         """
         alt = self.altitude if alt is None else float(alt)
+        east, north, yaw = float(east), float(north), float(yaw)
         if alt <= world.max_height + 1e-3:
             raise ValueError(f"alt={alt} m is not above the world's highest object ({world.max_height:.3f} m)")
         de, dn = self.ground_directions(yaw)
@@ -182,7 +183,7 @@ class Camera:
         de_t, dn_t = de * inv, dn * inv
 
         def below(s: np.ndarray) -> np.ndarray:
-            z = cv2.remap(h, x0 + s * de_t, y0 + s * dn_t, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+            z = cv2.remap(h, (x0 + s * de_t).astype(np.float32), (y0 + s * dn_t).astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                           borderValue=0)
             return (alt - s) <= z.reshape(s.shape)
 

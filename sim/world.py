@@ -9,7 +9,7 @@ beyond it):
   low-frequency mottling (a few per cent over tens of centimetres), which gives
   SIFT next to nothing to detect;
 - the objects are boxes, cans, domes and stepped blocks, 3 to 8 cm across and
-  2 to 12 cm high (real relief, so the reconstruction is truly 3D), each with a
+  1 to 12 cm high (real relief, so the reconstruction is truly 3D), each with a
   distinctive texture (multi-scale colour noise, stripes and printed letters,
   like the packaging and books of a real table-top scene) and a millimetre
   surface relief;
