@@ -1,0 +1,250 @@
+"""MAVSDK (a client nobody here wrote) flies the simulated PX4 vehicles.
+
+Every test runs on 127.0.0.1 with free ports; MAVSDK needs real-time message
+timing, so these take a few seconds each.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import socket
+import time
+
+import pytest
+
+mavsdk_asyncio = pytest.importorskip("mavsdk.asyncio")
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
+from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
+from mavsdk.asyncio.plugins.offboard import OffboardAsync, OffboardError, VelocityNedYaw  # noqa: E402
+from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
+from mavsdk.plugins.action import ActionError  # noqa: E402
+from mavsdk.plugins.offboard import OffboardResult  # noqa: E402
+from mavsdk.plugins.telemetry import FlightMode, LandedState  # noqa: E402
+
+from sim import SimFleet  # noqa: E402
+
+FAST = {"COM_DISARM_LAND": 0.5, "MPC_TKO_SPEED": 3.0, "MPC_LAND_SPEED": 2.0, "MIS_TAKEOFF_ALT": 2.5}
+KEY = bytes(range(100, 132))
+EARTH = 6378137.0
+
+
+def run(coro, timeout: float = 60.0):
+    return asyncio.run(asyncio.wait_for(coro, timeout))
+
+
+def gcs_config() -> Configuration:
+    return Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+
+
+async def first(gen, cond=lambda x: True, timeout: float = 10.0):
+    async def go():
+        async for item in gen:
+            if cond(item):
+                return item
+    return await asyncio.wait_for(go(), timeout)
+
+
+async def systems_by_id(m: Mavsdk, want: set[int], timeout: float = 10.0) -> dict:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        found = {await s.get_system_id(): s for s in await m.get_systems()}
+        if want <= set(found):
+            return found
+        await asyncio.sleep(0.1)
+    raise AssertionError(f"MAVSDK discovered {sorted(found)}, wanted {sorted(want)}")
+
+
+async def ready(system) -> TelemetryAsync:
+    tel = TelemetryAsync(system)
+    await first(tel.subscribe_health(), lambda h: h.is_global_position_ok and h.is_home_position_ok
+                and h.is_local_position_ok and h.is_armable)
+    return tel
+
+
+async def arm_and_take_off(system, tel) -> None:
+    act = ActionAsync(system)
+    await act.arm()
+    await first(tel.subscribe_armed(), lambda a: a)
+    await act.takeoff()
+    await first(tel.subscribe_position(), lambda p: p.relative_altitude_m > 2.3)
+    await first(tel.subscribe_flight_mode(), lambda f: f == FlightMode.HOLD)
+
+
+async def start_offboard(system) -> OffboardAsync:
+    off = OffboardAsync(system)
+    await off.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
+    await asyncio.sleep(1.2)  # PX4 wants the setpoint stream before the switch
+    await off.start()
+    return off
+
+
+async def fly_one(system, start) -> dict:
+    tel = await ready(system)
+    pos = await first(tel.subscribe_position())
+    north = math.radians(pos.latitude_deg - 47.397742) * EARTH
+    east = math.radians(pos.longitude_deg - 8.545594) * EARTH * math.cos(math.radians(47.397742))
+    assert (east, north) == pytest.approx(start, abs=0.05)
+    await arm_and_take_off(system, tel)
+    off = await start_offboard(system)
+    assert await off.is_active()
+    before = await first(tel.subscribe_position_velocity_ned())
+    await off.set_velocity_ned(VelocityNedYaw(0.0, 1.5, 0.0, 90.0))
+    await asyncio.sleep(2.0)
+    after = await first(tel.subscribe_position_velocity_ned())
+    moved_east = after.position.east_m - before.position.east_m
+    await off.stop()
+    mode = await first(tel.subscribe_flight_mode(), lambda f: f != FlightMode.OFFBOARD)
+    act = ActionAsync(system)
+    await act.land()
+    await first(tel.subscribe_landed_state(), lambda s: s == LandedState.ON_GROUND)
+    await first(tel.subscribe_armed(), lambda a: not a)
+    return {"moved_east": moved_east, "moved_north": after.position.north_m - before.position.north_m,
+            "mode_after_stop": mode}
+
+
+def test_mavsdk_discovers_and_flies_several_vehicles_end_to_end():
+    with SimFleet(3, params=FAST) as fleet:
+        async def main():
+            async with Mavsdk(gcs_config()) as m:
+                for e in fleet.endpoints:
+                    await m.add_any_connection(e.mavsdk_url)
+                found = await systems_by_id(m, {1, 2, 3})
+                return await asyncio.gather(fly_one(found[1], fleet.endpoints[0].start),
+                                            fly_one(found[3], fleet.endpoints[2].start))
+        results = run(main(), 90)
+        for r in results:
+            assert r["moved_east"] > 2.0 and abs(r["moved_north"]) < 0.3
+            assert r["mode_after_stop"] == FlightMode.HOLD
+        assert [v.armed for v in fleet.vehicles] == [False, False, False]
+        assert not fleet.vehicles[1].has_flown and fleet.vehicles[0].has_flown
+        assert fleet.error is None
+
+
+def test_mavsdk_offboard_start_fails_without_a_setpoint_stream():
+    with SimFleet(1, params=FAST) as fleet:
+        async def main():
+            async with Mavsdk(gcs_config()) as m:
+                await m.add_any_connection(fleet.endpoints[0].mavsdk_url)
+                system = (await systems_by_id(m, {1}))[1]
+                tel = await ready(system)
+                await arm_and_take_off(system, tel)
+                off = OffboardAsync(system)
+                with pytest.raises(OffboardError) as no_sp:
+                    await off.start()
+                await off.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
+                with pytest.raises(OffboardError) as too_soon:  # the stream is only milliseconds old
+                    await off.start()
+                mode = await first(tel.subscribe_flight_mode())
+                return no_sp.value.result, too_soon.value.result, mode
+        no_sp, too_soon, mode = run(main())
+        assert no_sp in (OffboardResult.NO_SETPOINT_SET, OffboardResult.COMMAND_DENIED)
+        assert too_soon == OffboardResult.COMMAND_DENIED
+        assert mode == FlightMode.HOLD
+        assert any("Offboard denied" in t for _, _, t in fleet.vehicles[0].statustexts)
+
+
+def test_stopping_the_setpoint_stream_triggers_the_failsafe():
+    with SimFleet(1, params=FAST) as fleet:
+        ep = fleet.endpoints[0]
+
+        async def main():
+            async with Mavsdk(gcs_config()) as ground:  # a second client on the ground-station port
+                await ground.add_any_connection(f"udpin://0.0.0.0:{ep.gcs_port}")
+                gsys = (await systems_by_id(ground, {1}))[1]
+                gtel = TelemetryAsync(gsys)
+                texts: list[str] = []
+
+                async def listen():
+                    async for st in gtel.subscribe_status_text():
+                        texts.append(st.text)
+                listener = asyncio.ensure_future(listen())
+                async with Mavsdk(gcs_config()) as pilot:
+                    await pilot.add_any_connection(ep.mavsdk_url)
+                    system = (await systems_by_id(pilot, {1}))[1]
+                    tel = await ready(system)
+                    await arm_and_take_off(system, tel)
+                    await start_offboard(system)
+                    await first(gtel.subscribe_flight_mode(), lambda f: f == FlightMode.OFFBOARD)
+                # the pilot is gone: its 20 Hz setpoint stream stopped
+                t0 = time.monotonic()
+                await first(gtel.subscribe_flight_mode(), lambda f: f == FlightMode.HOLD, timeout=5.0)
+                elapsed = time.monotonic() - t0
+                await asyncio.sleep(0.3)
+                listener.cancel()
+                return texts, elapsed
+        texts, elapsed = run(main())
+        assert any("offboard" in t.lower() and "failsafe" in t.lower() for t in texts), texts
+        assert 0.5 <= elapsed <= 3.0  # COM_OF_LOSS_T = 1 s
+        assert fleet.vehicles[0].in_air and fleet.vehicles[0].armed
+
+
+def test_unsigned_mavsdk_commands_are_refused_when_signing_is_on():
+    os.environ["MAVLINK20"] = "1"
+    from pymavlink import mavutil
+
+    with SimFleet(1, signing_key=KEY, params=FAST) as fleet:
+        ep = fleet.endpoints[0]
+
+        async def main():
+            async with Mavsdk(gcs_config()) as m:
+                await m.add_any_connection(ep.mavsdk_url)
+                system = (await systems_by_id(m, {1}))[1]
+                tel = await ready(system)  # signed telemetry is readable
+                with pytest.raises(ActionError):
+                    await ActionAsync(system).arm()
+                return await first(tel.subscribe_armed())
+        assert run(main()) is False
+        assert fleet.stats(0)["rx_bad_signature"] > 0
+        # a pymavlink client with the key is obeyed
+        conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{ep.gcs_port}", source_system=246, dialect="common")
+        try:
+            conn.setup_signing(KEY, sign_outgoing=True)
+            assert conn.wait_heartbeat(timeout=5) is not None
+            conn.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+            ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=3)
+            assert ack is not None and ack.result == 0 and fleet.vehicles[0].armed
+        finally:
+            conn.close()
+
+
+def test_garbage_on_the_port_changes_nothing_in_an_offboard_flight():
+    with SimFleet(1, params=FAST) as fleet:
+        ep = fleet.endpoints[0]
+        noise = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        rng = __import__("random").Random(5)
+
+        async def spray(seconds: float):
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                for _ in range(10):
+                    n = rng.randrange(1, 280)
+                    data = bytes(rng.randrange(256) for _ in range(n))
+                    if rng.random() < 0.3:
+                        data = b"\xfd" + data  # looks like a MAVLink 2 frame start
+                    noise.sendto(data, ("127.0.0.1", ep.vehicle_port))
+                await asyncio.sleep(0.01)
+
+        async def main():
+            async with Mavsdk(gcs_config()) as m:
+                await m.add_any_connection(ep.mavsdk_url)
+                system = (await systems_by_id(m, {1}))[1]
+                tel = await ready(system)
+                await arm_and_take_off(system, tel)
+                off = await start_offboard(system)
+                before = await first(tel.subscribe_position_velocity_ned())
+                await off.set_velocity_ned(VelocityNedYaw(1.0, 0.0, 0.0, 0.0))
+                await spray(2.0)
+                after = await first(tel.subscribe_position_velocity_ned())
+                mode = await first(tel.subscribe_flight_mode())
+                await off.stop()
+                return after.position.north_m - before.position.north_m, mode
+        try:
+            moved, mode = run(main())
+        finally:
+            noise.close()
+        assert mode == FlightMode.OFFBOARD and moved > 1.4
+        st = fleet.stats(0)
+        assert st["rx_bad"] > 100 and st["rx_errors"] == 0
+        assert fleet.error is None
