@@ -8,8 +8,12 @@ A complete example lives in ``mission/examples/mission.toml``.  Sections:
                    ``geojson`` / ``kml`` polygon file (relative to the mission file)
 ``[density]``      ``preset`` or ``floor`` + ``components``
 ``[coverage]``     ``radius`` directly, or ``fov_deg`` (with the mission altitude);
-                   ``gain``
-``[safety]``       ``max_speed``, ``min_separation``, ``margin``, ``gamma``
+                   ``gain``, ``controller`` ("refined": paper controller then an H_h
+                   refinement; "paper": the paper's controller only),
+                   ``refine_softness``, ``refine_speed``
+``[safety]``       ``max_speed``, ``min_separation``, ``margin``, ``barrier_rate`` (1/s: how
+                   fast a pair may use up its separation slack; keep it well below
+                   1 / (velocity lag) so real vehicles do not overshoot)
 ``[convergence]``  ``speed_threshold``, ``hold_s``, ``timeout_s``
 ``[battery]``      ``rtl_below``
 ``[[vehicles]]``   ``connect`` URL, ``system_id``, optional ``home_offset`` [x, y]
@@ -69,7 +73,10 @@ class MissionConfig:
     max_speed: float = 0.5
     min_separation: float = 0.15
     margin: float = 0.05
-    gamma: float = 0.5
+    barrier_rate: float = 1.0
+    controller: str = "refined"
+    refine_softness: float = 0.05
+    refine_speed: float = 0.2
     speed_threshold: float = 0.02
     hold_s: float = 2.0
     converge_timeout_s: float = 120.0
@@ -294,7 +301,11 @@ def parse_mission(doc: dict, base_dir: Path | None = None, source: str = "<missi
     _build_density(density, "density")
 
     cv = _table(doc, "coverage")
-    _check_unknown(cv, {"radius", "fov_deg", "gain"}, "coverage")
+    _check_unknown(cv, {"radius", "fov_deg", "gain", "controller", "refine_softness", "refine_speed"},
+                   "coverage")
+    controller = cv.get("controller", "refined")
+    if controller not in ("paper", "refined"):
+        raise InputError(f"coverage.controller must be paper or refined, got {controller!r}")
     fov = None
     if "radius" in cv and "fov_deg" in cv:
         raise InputError("coverage needs coverage.radius or coverage.fov_deg, not both")
@@ -305,7 +316,7 @@ def parse_mission(doc: dict, base_dir: Path | None = None, source: str = "<missi
         radius = _num(cv, "radius", "coverage", 0.5, lo=0.0, lo_open=True)
 
     s = _table(doc, "safety")
-    _check_unknown(s, {"max_speed", "min_separation", "margin", "gamma"}, "safety")
+    _check_unknown(s, {"max_speed", "min_separation", "margin", "barrier_rate"}, "safety")
     c = _table(doc, "convergence")
     _check_unknown(c, {"speed_threshold", "hold_s", "timeout_s"}, "convergence")
     b = _table(doc, "battery")
@@ -357,10 +368,13 @@ def parse_mission(doc: dict, base_dir: Path | None = None, source: str = "<missi
         rate_hz=_num(m, "rate_hz", "mission", 20.0, lo=1.0, hi=100.0),
         step_timeout_s=_num(m, "step_timeout_s", "mission", 30.0, lo=0.0, lo_open=True),
         gain=_num(cv, "gain", "coverage", 1.0, lo=0.0, lo_open=True),
+        controller=controller,
+        refine_softness=_num(cv, "refine_softness", "coverage", 0.05, lo=0.0, lo_open=True),
+        refine_speed=_num(cv, "refine_speed", "coverage", 0.2, lo=0.0, lo_open=True),
         max_speed=_num(s, "max_speed", "safety", 0.5, lo=0.0, lo_open=True),
         min_separation=_num(s, "min_separation", "safety", 0.15, lo=0.0),
         margin=_num(s, "margin", "safety", 0.05, lo=0.0),
-        gamma=_num(s, "gamma", "safety", 0.5, lo=0.0, lo_open=True, hi=1.0),
+        barrier_rate=_num(s, "barrier_rate", "safety", 1.0, lo=0.0, lo_open=True),
         speed_threshold=_num(c, "speed_threshold", "convergence", 0.02, lo=0.0, lo_open=True),
         hold_s=_num(c, "hold_s", "convergence", 2.0, lo=0.0),
         converge_timeout_s=_num(c, "timeout_s", "convergence", 120.0, lo=0.0, lo_open=True),

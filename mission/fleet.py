@@ -28,6 +28,7 @@ import numpy as np
 
 from mission.clock import Clock, MonotonicClock
 from mission.config import MissionConfig
+from mission.controller import FleetController
 from mission.frame import geodetic_to_enu
 from mission.offboard import Runner, Step, Timeouts
 from mission.safety import SafetyLimits, fence_from_vertices, filter_agent, min_pairwise_distance
@@ -108,8 +109,9 @@ class Fleet:
         Set it (from a signal handler) to hold and land everyone.
     timeouts : Timeouts, optional
     controller : callable, optional
-        ``controller(P) -> U`` nominal velocities; default the paper controller
-        ``coverage.control(P, gain, max_speed)``.
+        ``controller(P) -> U`` nominal velocities; default a
+        :class:`~mission.controller.FleetController` of the config's kind.  If it
+        has ``advance()``, that is called when a stage converges.
     """
 
     def __init__(
@@ -130,7 +132,8 @@ class Fleet:
         self.stop = stop or threading.Event()
         self.timeouts = timeouts or Timeouts(takeoff=config.step_timeout_s + 10, offboard=config.step_timeout_s / 2)
         self.runners = [Runner(v, config.altitude_of(k), self.timeouts, self.clock) for k, v in enumerate(vehicles)]
-        self.controller = controller or (lambda P: coverage.control(P, gain=config.gain, max_speed=config.max_speed))
+        self.controller = controller or FleetController(
+            coverage, config.gain, config.max_speed, config.controller, config.refine_softness, config.refine_speed)
         self.on_cycle = on_cycle
         self.min_separation = float("inf")
         self._busy: dict[str, threading.Thread] = {}
@@ -139,7 +142,8 @@ class Fleet:
         self.limits = SafetyLimits(
             dt=1.0 / config.rate_hz, max_speed=config.max_speed,
             min_separation=config.min_separation + config.margin,
-            fence=fence_from_vertices(config.vertices), gamma=config.gamma,
+            fence=fence_from_vertices(config.vertices),
+            gamma=min(1.0, config.barrier_rate / config.rate_hz),
         )
 
     # -- helpers ------------------------------------------------------------------------
@@ -323,6 +327,8 @@ class Fleet:
                     r.drop(f"no heartbeat for {s.heartbeat_age:.1f} s")
                     log.warning("mission: %s dropped; the others re-cover Q", r.name)
                     still_since = None
+                    if hasattr(self.controller, "restart"):
+                        self.controller.restart()
                 elif s.battery is not None and s.battery < cfg.rtl_below:
                     log.warning("mission: %s battery %.0f %%: returning to launch", r.name, 100 * s.battery)
                     self._background(r, r.return_home)
@@ -352,7 +358,11 @@ class Fleet:
             now = self.clock.now()
             if speed < cfg.speed_threshold:
                 still_since = now if still_since is None else still_since
-                if now - still_since >= cfg.hold_s:
+                if now - still_since >= cfg.hold_s and getattr(self.controller, "advance", lambda: False)():
+                    log.info("mission: stage converged after %.1f s: refining H_h (stage %d)",
+                             now - start, self.controller.stage)
+                    still_since = None
+                elif now - still_since >= cfg.hold_s:
                     log.info("mission: converged (speeds < %g m/s for %g s) after %.1f s",
                              cfg.speed_threshold, cfg.hold_s, now - start)
                     return True, "converged", cycles, late, history

@@ -1,0 +1,82 @@
+"""Nominal fleet velocities from ``covphoto``: the paper's controller, then an H_h refinement (pure).
+
+Stage 1 is the paper's controller ``u_i = -k (p_i - C_i)`` (a descent of H_g).
+The safety filter keeps pairs ``d_min`` apart, so the fleet cannot reach the
+near-coincident pairs H_g descent wants, and what it settles on can be worse in
+H_h than the uniform grid.  Stage 2 ("refined", the default) therefore descends
+H_h itself: the gradient of H_h with the field-of-view step smoothed over
+``softness`` metres (:meth:`covphoto.Coverage.smoothed_h_gradient`), as a
+gradient flow ``u = -kappa grad`` whose gain ``kappa`` is fixed when the stage
+starts so that the fastest agent starts at ``speed`` m/s; speeds then fall to
+zero as the flow converges.  Both stages go through the same safety filter.
+
+The fleet loop decides when a stage has converged (speeds below a threshold for
+a hold time) and calls :meth:`FleetController.advance`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+CONTROLLERS = ("paper", "refined")
+
+
+class FleetController:
+    """Stateful nominal controller: ``controller(P) -> U`` (n, 2), region frame m/s.
+
+    Parameters
+    ----------
+    coverage : covphoto.Coverage
+    gain : float
+        Paper controller gain k (1/s).
+    max_speed : float
+        Speed limit applied to the nominal velocities (m/s).
+    kind : {"paper", "refined"}
+    softness : float
+        Smoothing width of the refinement stage (m).
+    speed : float
+        Initial fastest speed of the refinement flow (m/s).
+    """
+
+    def __init__(self, coverage: Any, gain: float, max_speed: float, kind: str = "refined",
+                 softness: float = 0.05, speed: float = 0.2) -> None:
+        if kind not in CONTROLLERS:
+            raise ValueError(f"controller must be one of {CONTROLLERS}, got {kind!r}")
+        self.coverage = coverage
+        self.gain = gain
+        self.max_speed = max_speed
+        self.kind = kind
+        self.softness = softness
+        self.speed = min(speed, max_speed)
+        self.stage = 1
+        self._kappa: float | None = None
+
+    @property
+    def stages(self) -> int:
+        return 1 if self.kind == "paper" else 2
+
+    def advance(self) -> bool:
+        """Move to the next stage; False if this was the last one."""
+        if self.stage >= self.stages:
+            return False
+        self.stage += 1
+        self._kappa = None
+        return True
+
+    def restart(self) -> None:
+        """Back to stage 1 (the fleet changed: a vehicle was dropped)."""
+        self.stage = 1
+        self._kappa = None
+
+    def __call__(self, P: np.ndarray) -> np.ndarray:
+        if self.stage == 1:
+            return self.coverage.control(P, gain=self.gain, max_speed=self.max_speed)
+        _, G = self.coverage.smoothed_h_gradient(P, self.softness)
+        if self._kappa is None:
+            gmax = float(np.linalg.norm(G, axis=1).max())
+            self._kappa = self.speed / gmax if gmax > 0 else 0.0
+        U = -self._kappa * G
+        s = np.linalg.norm(U, axis=1, keepdims=True)
+        return np.where(s > self.max_speed, U * (self.max_speed / np.maximum(s, 1e-300)), U)

@@ -1,0 +1,255 @@
+"""``covphoto fly``: fly a fleet to the imaging configuration, capture, land.
+
+    covphoto fly mission.toml                      # real vehicles of the mission file
+    covphoto fly --sim 9                           # nine simulated PX4 vehicles, in this process
+    covphoto fly mission.toml --connect udpin://0.0.0.0:14540 --connect udpin://0.0.0.0:14541
+
+Flags override the mission file.  With ``--json`` one JSON object goes to
+stdout (``final``, ``vehicles``, ``captures``, ``min_separation``,
+``duration_s``, ``costs``, ...); logs and progress go to stderr.
+
+This module is a command (composition root): with ``--sim`` it starts the
+simulator of ``sim/`` in-process, which is the only place ``mission`` code
+touches ``sim`` (lazily); the mission library itself never imports it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import signal
+import sys
+import threading
+from dataclasses import replace
+from typing import Any
+
+from covphoto.errors import InputError
+
+HELP = "fly a fleet (MAVLink or simulated) to the coverage configuration, capture, land"
+
+log = logging.getLogger("mission")
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("mission", nargs="?", help="mission TOML file (default: the embedded phi1 mission)")
+    parser.add_argument("--connect", action="append", metavar="URL", default=None,
+                        help="vehicle link URL, repeatable (udpin://HOST:PORT, udpout://, tcp://, serial:///dev/X:BAUD);"
+                             " append #K for system id K (default: the k-th URL is system id k)")
+    parser.add_argument("--backend", choices=("pymavlink", "mavsdk"), help="vehicle backend (default pymavlink)")
+    parser.add_argument("--density", help="density preset (phi1, phi2) or a GaussianMixture JSON file")
+    parser.add_argument("--region", help="xmin,ymin,xmax,ymax in metres, or a GeoJSON/KML polygon file")
+    parser.add_argument("--radius", type=float, help="field-of-view radius r, metres")
+    parser.add_argument("--altitude", type=float, help="flight altitude, metres above take-off")
+    parser.add_argument("--rate", type=float, help="fleet loop rate, Hz (default 20)")
+    parser.add_argument("--min-separation", type=float, help="minimum distance between vehicles, metres")
+    parser.add_argument("--max-speed", type=float, help="horizontal speed limit, m/s")
+    parser.add_argument("--gain", type=float, help="controller gain k")
+    parser.add_argument("--timeout", type=float, help="convergence timeout, seconds")
+    parser.add_argument("--sim", type=int, metavar="N", help="start N simulated PX4 vehicles in this process and fly them")
+    parser.add_argument("--kill", action="append", default=[], metavar="I@T",
+                        help="with --sim: kill simulated vehicle I (0-based) T seconds after the start (fault drill)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+
+
+def _parse_connect(urls: list[str]):
+    from mission.config import VehicleConfig
+
+    out = []
+    for k, u in enumerate(urls):
+        sid = k + 1
+        if "#" in u:
+            u, s = u.rsplit("#", 1)
+            try:
+                sid = int(s)
+            except ValueError:
+                raise InputError(f"--connect {u}#{s}: system id must be an integer") from None
+        if not 1 <= sid <= 255:
+            raise InputError(f"--connect: system id {sid} not in 1..255")
+        out.append(VehicleConfig(connect=u, system_id=sid))
+    return tuple(out)
+
+
+def build_config(args: argparse.Namespace):
+    """The mission config from the file (or the embedded default) and the flags."""
+    from mission.config import default_mission, load_mission, parse_density_arg, parse_region_arg
+
+    cfg = load_mission(args.mission) if args.mission else default_mission()
+    over: dict[str, Any] = {}
+    if args.density:
+        over["density"] = parse_density_arg(args.density)
+    if args.region:
+        verts, origin = parse_region_arg(args.region, cfg.origin)
+        from covphoto import Region
+
+        Region(verts)
+        over["vertices"], over["origin"] = verts, origin
+    for flag, name in (("radius", "radius"), ("altitude", "altitude"), ("rate", "rate_hz"),
+                       ("min_separation", "min_separation"), ("max_speed", "max_speed"), ("gain", "gain"),
+                       ("timeout", "converge_timeout_s")):
+        v = getattr(args, flag)
+        if v is not None:
+            if not v > 0 and flag != "min_separation":
+                raise InputError(f"--{flag.replace('_', '-')} must be > 0")
+            over[name] = v
+    if args.altitude is not None and cfg.fov_deg is not None and args.radius is None:
+        import math
+
+        over["radius"] = args.altitude * math.tan(math.radians(cfg.fov_deg) / 2)
+    if args.backend:
+        over["backend"] = args.backend
+    if args.connect:
+        over["vehicles"] = _parse_connect(args.connect)
+    return cfg.with_overrides(**over)
+
+
+@contextlib.contextmanager
+def stop_on_signals(stop: threading.Event):
+    """SIGINT / SIGTERM set ``stop`` (the fleet then holds and lands everyone) instead of killing us."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, _frame):
+        if not stop.is_set():
+            log.warning("mission: %s received: holding, then landing every vehicle", signal.Signals(signum).name)
+        stop.set()
+
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def sim_layout(cfg, n: int, seed: int = 0):
+    """Seeded random start positions inside Q, every pair at least d_min + margin + 5 cm apart."""
+    import numpy as np
+
+    from covphoto import Region
+
+    region = Region(cfg.vertices)
+    rng = np.random.default_rng(seed)
+    gap = cfg.min_separation + cfg.margin + 0.05
+    for _ in range(1000):
+        P = region.sample(n, rng)
+        D = np.linalg.norm(P[:, None] - P[None], axis=-1) + np.eye(n) * 1e9
+        if D.min() >= gap:
+            return P
+    raise InputError(f"--sim {n}: cannot place {n} vehicles {gap:.2f} m apart in the region")
+
+
+@contextlib.contextmanager
+def simulated_fleet(n: int, cfg, **sim_kw: Any):
+    """Start ``n`` simulated PX4 vehicles of ``sim/`` (lazily imported) and point ``cfg`` at them.
+
+    The vehicles start on the ground at seeded random positions inside Q; the
+    region frame's origin is the simulator's home.
+    """
+    import sim
+    from mission.config import VehicleConfig
+    from mission.vehicle import GeoPoint
+
+    if n < 2:
+        raise InputError("--sim needs at least 2 vehicles")
+    sim_kw.setdefault("layout", sim_layout(cfg, n))
+    sim_kw.setdefault("gcs_port", False)
+    with sim.SimFleet(n, **sim_kw) as fleet:
+        vehicles = tuple(VehicleConfig(connect=f"udpin://{e.host}:{e.client_port}", system_id=e.sysid)
+                         for e in fleet.endpoints)
+        yield fleet, replace(cfg, vehicles=vehicles, origin=GeoPoint(*fleet.home))
+
+
+def run(args: argparse.Namespace) -> int:
+    from mission.backends import open_vehicles
+    from mission.clock import MonotonicClock
+    from mission.config import build_coverage
+    from mission.fleet import Fleet
+
+    if args.sim is not None and args.connect:
+        raise InputError("--sim and --connect are exclusive")
+    if args.kill and args.sim is None:
+        raise InputError("--kill needs --sim")
+    kills = []
+    for k in args.kill:
+        try:
+            i, t = k.split("@")
+            kills.append((int(i), float(t)))
+        except ValueError:
+            raise InputError(f"--kill {k!r}: expected I@T, e.g. 3@10") from None
+    cfg = build_config(args)
+    coverage = build_coverage(cfg)
+    _setup_logging()
+    stop = threading.Event()
+    clock = MonotonicClock()
+    with contextlib.ExitStack() as stack:
+        sim_fleet = None
+        if args.sim is not None:
+            sim_fleet, cfg = stack.enter_context(simulated_fleet(args.sim, cfg))
+            for i, _ in kills:
+                if not 0 <= i < args.sim:
+                    raise InputError(f"--kill {i}: no simulated vehicle {i}")
+        vehicles, close = open_vehicles(cfg, clock)
+        stack.callback(close)
+        timers = [threading.Timer(t, _kill, (sim_fleet, i)) for i, t in kills]
+        for tm in timers:
+            tm.daemon = True
+            tm.start()
+            stack.callback(tm.cancel)
+        fleet = Fleet(vehicles, cfg, coverage, clock=clock, stop=stop)
+        with stop_on_signals(stop):
+            result = fleet.run()
+    out = result.to_dict()
+    out["mission"] = {"source": cfg.source, "backend": cfg.backend, "n": len(cfg.vehicles), "radius": cfg.radius,
+                      "altitude": cfg.altitude, "rate_hz": cfg.rate_hz, "min_separation": cfg.min_separation,
+                      "max_speed": cfg.max_speed, "gain": cfg.gain, "sim": args.sim}
+    if args.json:
+        print(json.dumps(out, default=_json_default))
+    else:
+        _print_summary(out)
+    landed = all(v["landed"] or v["step"] == "dropped" for v in out["vehicles"].values())
+    if stop.is_set():
+        return 130 if landed else 1
+    return 0 if (result.converged and landed) else 1
+
+
+def _kill(sim_fleet, i: int) -> None:
+    log.warning("fault drill: killing simulated vehicle %d", i)
+    sim_fleet.kill(i)
+
+
+def _json_default(o: Any) -> Any:
+    import numpy as np
+
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    raise TypeError(type(o).__name__)
+
+
+def _setup_logging() -> None:
+    lg = logging.getLogger("mission")
+    if lg.level == logging.NOTSET or lg.level > logging.INFO:
+        lg.setLevel(logging.INFO)
+    if not lg.handlers and not logging.getLogger().handlers:
+        h = logging.StreamHandler(sys.stderr)
+        h.setFormatter(logging.Formatter("%(asctime)s %(message)s"))
+        lg.addHandler(h)
+
+
+def _print_summary(out: dict[str, Any]) -> None:
+    c = out["costs"]
+    print(f"mission {'converged' if out['converged'] else 'ended'} ({out['reason']}) in {out['duration_s']:.1f} s")
+    if c["H_h"] is not None:
+        print(f"  H_h {c['H_h']:.5f}   H_g {c['H_g']:.5f}   H_g/beta^2 {c['upper']:.5f}")
+    ms = out["min_separation"]
+    print(f"  smallest pairwise distance in flight: {ms:.3f} m" if ms is not None else "  no pairwise distance seen")
+    print(f"  captures: {len(out['captures'])}")
+    for name, v in out["vehicles"].items():
+        pos = v["position"]
+        p = "-" if pos is None else f"({pos[0]:.3f}, {pos[1]:.3f})"
+        print(f"  {name:>6}  {v['step']:<9} {v['mode']:<12} armed={v['armed']!s:<5} landed={v['landed']!s:<5} {p}"
+              + (f"  {v['error']}" if v["error"] else ""))
