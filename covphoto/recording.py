@@ -56,9 +56,14 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
+import functools
+import logging
 import os
+import queue
 import re
 import sys
+import threading
+import time as _time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -98,6 +103,8 @@ _VIRIDIS = np.array(
     dtype=float,
 )
 _MAP_Z = 0.0  # plan agents sit on the map plane; flights carry their own altitude
+_log = logging.getLogger("covphoto.recording")
+_QUEUE_MAX = 20_000  # pending calls; beyond this calls are dropped (counted), never waited for
 _VEHICLE_FLUSH_ROWS = 20  # ~1 s at the 20 Hz fleet rate
 _VEHICLE_FLUSH_SECONDS = 1.0
 
@@ -370,9 +377,38 @@ def _xyz(points: np.ndarray, z: float = _MAP_Z) -> np.ndarray:
     return np.column_stack([p, np.full(len(p), z, dtype=np.float32)])
 
 
-def _closed(polygon: np.ndarray, z: float = _MAP_Z) -> np.ndarray:
+def _closed_ring(polygon: np.ndarray, z: float = _MAP_Z) -> np.ndarray:
     v = _xyz(polygon, z)
     return np.vstack([v, v[:1]])
+
+
+def _deferred(method: Callable[..., None]) -> Callable[..., None]:
+    """Run a logging method on the recorder's worker thread; the caller only enqueues.
+
+    Arrays are copied on the caller's side (the caller may reuse them); a full queue
+    drops the call and counts it rather than block a flight loop.
+    """
+
+    @functools.wraps(method)
+    def wrapper(self: Recorder, *args: Any, **kwargs: Any) -> None:
+        if self.stream is None:
+            return
+        if self._worker is not None and threading.current_thread() is self._worker:
+            method(self, *args, **kwargs)  # a logging method calling another one
+            return
+        if self._closed:
+            return
+        if self._worker is None:
+            method(self, *args, **kwargs)
+            return
+        args = tuple(np.array(a) if isinstance(a, np.ndarray) else a for a in args)
+        kwargs = {k: np.array(v) if isinstance(v, np.ndarray) else v for k, v in kwargs.items()}
+        try:
+            self._queue.put_nowait((method, args, kwargs))
+        except queue.Full:
+            self.dropped += 1
+
+    return wrapper
 
 
 @dataclass
@@ -399,9 +435,26 @@ class Recorder:
         The ``.rrd`` file being written, if any.
     serve
         Whether a web viewer is being served (``close`` then waits for Ctrl-C).
+    threaded
+        Log from a worker thread: the ``log_*`` methods then only copy their
+        arguments onto a queue (a few microseconds), so a flight loop never waits
+        for encoding. The SDK then batches and writes in its own thread.
+
+    Attributes
+    ----------
+    dropped
+        Calls dropped because the queue was full (reported by ``close``).
     """
 
-    def __init__(self, stream: Any | None, *, command: str = "", path: Path | None = None, serve: bool = False):
+    def __init__(
+        self,
+        stream: Any | None,
+        *,
+        command: str = "",
+        path: Path | None = None,
+        serve: bool = False,
+        threaded: bool = True,
+    ):
         self._rr: Any = None
         if stream is not None:
             import rerun as rr
@@ -420,8 +473,42 @@ class Recorder:
         self._has_vehicles = False
         self._has_events = False
         self._closed = False
+        self.dropped = 0
+        self.errors = 0
+        self._queue: queue.Queue[Any] = queue.Queue(maxsize=_QUEUE_MAX)
+        self._worker: threading.Thread | None = None
         if stream is not None:
             stream.log("/world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+            if threaded:
+                self._worker = threading.Thread(target=self._work, name="covphoto recording", daemon=True)
+                self._worker.start()
+
+    def _work(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            if isinstance(item, threading.Event):
+                item.set()
+                continue
+            method, args, kwargs = item
+            try:
+                method(self, *args, **kwargs)
+            except Exception:  # noqa: BLE001  # a bad value must not end the recording, nor the flight
+                self.errors += 1
+                if self.errors == 1:
+                    _log.exception("recording: %s failed (further failures are only counted)", method.__name__)
+            # Hand the GIL back between calls, so a waking flight loop waits for one call at most,
+            # not for Python's 5 ms switch interval.
+            _time.sleep(0)
+
+    def _sync(self, timeout: float = 60.0) -> None:
+        """Wait until the worker has run every call queued so far."""
+        if self._worker is None or threading.current_thread() is self._worker or not self._worker.is_alive():
+            return
+        done = threading.Event()
+        self._queue.put(done)
+        done.wait(timeout)
 
     @property
     def enabled(self) -> bool:
@@ -451,6 +538,7 @@ class Recorder:
 
     # -- static scene ---------------------------------------------------------------------------
 
+    @_deferred
     def log_region(self, vertices: np.ndarray) -> None:
         """Log the region outline (static).
 
@@ -464,10 +552,11 @@ class Recorder:
         v = np.asarray(vertices, dtype=float)
         self._bounds = (float(v[:, 0].min()), float(v[:, 1].min()), float(v[:, 0].max()), float(v[:, 1].max()))
         self.stream.log(
-            "/world/region", self._rr.LineStrips3D([_closed(v)], colors=[[255, 255, 255]], radii=[0.006]), static=True
+            "/world/region", self._rr.LineStrips3D([_closed_ring(v)], colors=[[255, 255, 255]], radii=[0.006]), static=True
         )
         self._send_blueprint()
 
+    @_deferred
     def log_density(self, phi: Callable[[np.ndarray], np.ndarray], region: Any, resolution: int = 61) -> None:
         """Log the density phi over the region as a colour-mapped mesh (static).
 
@@ -511,6 +600,7 @@ class Recorder:
 
     # -- the coverage iteration -----------------------------------------------------------------
 
+    @_deferred
     def log_step(
         self,
         step: int,
@@ -560,7 +650,7 @@ class Recorder:
                 "/world/agents/fov",
                 rr.Ellipsoids3D(
                     centers=P,
-                    half_sizes=[[r, r, 1e-3]] * n,
+                    half_sizes=np.tile(np.float32([r, r, 1e-3]), (n, 1)),
                     colors=np.column_stack([colours, np.full(n, 40, dtype=np.uint8)]),
                     line_radii=[0.002],
                     fill_mode=rr.components.FillMode.TransparentFillMajorWireframe,
@@ -571,7 +661,7 @@ class Recorder:
             s.log(
                 "/world/cells",
                 rr.LineStrips3D(
-                    [_closed(cells[p], z=0.001) for p in pairs],
+                    [_closed_ring(cells[p], z=0.001) for p in pairs],
                     colors=[_pair_colour(i, j) for i, j in pairs],
                     labels=[f"{i}-{j}" for i, j in pairs],
                     show_labels=False,
@@ -587,6 +677,7 @@ class Recorder:
                 if name in costs and costs[name] is not None:
                     s.log(f"/costs/{name}", rr.Scalars(float(costs[name])))
 
+    @_deferred
     def log_steps(
         self,
         steps: np.ndarray,
@@ -612,6 +703,7 @@ class Recorder:
 
     # -- vehicles and events --------------------------------------------------------------------
 
+    @_deferred
     def log_vehicle(
         self,
         time: float,
@@ -693,6 +785,7 @@ class Recorder:
         for col, name in ((4, "speed"), (5, "armed"), (6, "link")):
             s.send_columns(f"/vehicles/{vid}/{name}", indexes=index, columns=rr.Scalars.columns(scalars=rows[:, col]))
 
+    @_deferred
     def log_event(
         self,
         time: float | None,
@@ -738,6 +831,7 @@ class Recorder:
 
     # -- images, reconstruction, tables ---------------------------------------------------------
 
+    @_deferred
     def log_image(
         self,
         name: str,
@@ -790,6 +884,7 @@ class Recorder:
         if key not in self._cameras:
             self._cameras.append(key)
 
+    @_deferred
     def log_point_cloud(
         self,
         points: np.ndarray,
@@ -834,6 +929,7 @@ class Recorder:
         if name not in self._clouds:
             self._clouds.append(entity_id(name))
 
+    @_deferred
     def log_table(self, markdown: str, *, name: str = "comparison") -> None:
         """Log a markdown document (the comparison table) under ``/<name>`` (static)."""
         if not self.enabled:
@@ -858,12 +954,21 @@ class Recorder:
             make_default=True,
         )
 
-    def flush(self) -> None:
-        """Send buffered vehicle states and wait until the sinks have them."""
-        if not self.enabled:
-            return
+    @_deferred
+    def _flush_vehicles(self) -> None:
         for vid, buf in self._vehicles.items():
             self._flush_vehicle(vid, buf)
+
+    @_deferred
+    def _final_blueprint(self) -> None:
+        self._send_blueprint()
+
+    def flush(self) -> None:
+        """Send queued calls and buffered vehicle states, and wait until the sinks have them."""
+        if not self.enabled or self._closed:
+            return
+        self._flush_vehicles()
+        self._sync()
         self.stream.flush()
 
     def close(self, *, announce: bool = True) -> Path | None:
@@ -879,11 +984,15 @@ class Recorder:
         """
         if not self.enabled or self._closed:
             return self.path
+        self._flush_vehicles()
+        self._final_blueprint()
         self._closed = True
-        for vid, buf in self._vehicles.items():
-            self._flush_vehicle(vid, buf)
-        self._send_blueprint()
+        if self._worker is not None:
+            self._queue.put(None)
+            self._worker.join()
         self.stream.flush()
+        if self.dropped or self.errors:
+            _log.warning("recording: %d call(s) dropped (queue full), %d failed", self.dropped, self.errors)
         if announce and self.path is not None:
             print(f"recording: {self.path}", file=sys.stderr)
         if self._serve:
@@ -898,6 +1007,7 @@ class Recorder:
         self.stream.disconnect()
         return self.path
 
+    @_deferred
     def log_plan(
         self,
         positions: np.ndarray,

@@ -99,7 +99,7 @@ while True:
     for v in (1, 2):
         rec.log_vehicle(0.05 * k, v, [v, 0.0, 1.0], 0.1, "OFFBOARD", True, True)
     if k == 50:
-        rec.stream.flush()
+        rec.flush()
         print("ready", flush=True)
     k += 1
     time.sleep(0.002)
