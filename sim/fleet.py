@@ -35,6 +35,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
+from sim import px4
 from sim.clock import RealClock
 from sim.vehicle import CaptureRequest, Vehicle, VehicleOptions
 
@@ -258,6 +259,9 @@ class SimFleet:
             raise ValueError("signing_key must be 32 bytes")
         if len(home) not in (2, 3):
             raise ValueError("home must be (lat, lon) or (lat, lon, alt)")
+        unknown = sorted(set(params or {}) - set(px4.PARAM_DEFAULTS))
+        if unknown:
+            raise ValueError(f"unknown PX4 parameter(s) {', '.join(unknown)}; known: {', '.join(px4.PARAM_DEFAULTS)}")
         self.n = n
         self.host = host
         self.clock = clock or RealClock()

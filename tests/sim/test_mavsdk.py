@@ -25,6 +25,8 @@ from mavsdk.plugins.telemetry import FlightMode, LandedState  # noqa: E402
 
 from sim import SimFleet  # noqa: E402
 
+pytestmark = pytest.mark.slow
+
 FAST = {"COM_DISARM_LAND": 0.5, "MPC_TKO_SPEED": 3.0, "MPC_LAND_SPEED": 2.0, "MIS_TAKEOFF_ALT": 2.5}
 KEY = bytes(range(100, 132))
 EARTH = 6378137.0
