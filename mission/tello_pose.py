@@ -27,6 +27,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import socket
 import threading
 import time
@@ -213,6 +214,7 @@ class MocapMavlinkPose(PoseSource):
     NED_FRAMES = (1, 20)  # MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_FRD
 
     def __init__(self, url: str, bodies: Mapping[str, int], clock: Callable[[], float] = time.monotonic) -> None:
+        os.environ.setdefault("MAVLINK20", "1")  # ODOMETRY is a MAVLink 2 message
         from pymavlink import mavutil
 
         self.clock = clock

@@ -30,7 +30,8 @@ this emulator's choices and are named here):
   :data:`RC_FULL_YAW` deg/s in yaw; velocity follows with a first-order lag and
   an acceleration limit.
 - Auto-land: in the air, 15 s without a control command (``rc`` counts; read
-  commands do not) and the drone lands itself.  Battery drains in the air and
+  commands do not; counted from the end of a motion command) and the drone
+  lands itself.  Battery drains in the air and
   at rest; at :data:`LOW_BATTERY` percent it lands and refuses ``takeoff``.
 - Mission pads (``mon`` / ``moff`` / ``mdirection``): the nearest pad within
   ``pad_range`` of the point below the drone is reported as ``mid``, ``x y z``
@@ -186,6 +187,8 @@ class EmulatedTello:
         self.battery = max(0.0, self.battery - dt * (self.drain_air if self.flying else self.drain_ground))
         if self.flying:
             self.motor_time += dt
+            if self.motion is not None and not self.landing:
+                self.last_command = now  # the 15 s count starts when a motion command is done
             if not self.landing and now - self.last_command > AUTO_LAND_AFTER:
                 log.warning("tello %d: no command for %.0f s: auto-landing", self.index, AUTO_LAND_AFTER)
                 self.auto_landings += 1
@@ -217,13 +220,15 @@ class EmulatedTello:
                     v = min(m.speed, dist / max(VELOCITY_LAG, 1e-3), math.sqrt(2 * MAX_ACCEL * dist))
                     want = d / max(dist, 1e-9) * v
             elif m.target_heading is not None:
-                err = -_wrap_deg(math.degrees(m.target_heading - self.heading))  # clockwise degrees to go
-                if abs(err) <= 1:
+                # turn at the full yaw rate and stop on the target (no lag: SDK turns end where asked)
+                togo = m.target_heading - self.heading
+                turn = math.radians(RC_FULL_YAW) * dt
+                if abs(togo) <= turn:
                     self.heading = m.target_heading
                     self.motion = None
                     done.append("ok")
                 else:
-                    want_yaw = math.copysign(min(RC_FULL_YAW, abs(err) / 0.2), err)
+                    self.heading += math.copysign(turn, togo)
         elif self.flying:
             if self.faults.silent:
                 self.rc = (0, 0, 0, 0)  # off the network: it hovers

@@ -1,0 +1,327 @@
+"""The Tello adapter's protocol layer, pose sources and keep-alive, against the emulator on loopback."""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import time
+
+import numpy as np
+import pytest
+
+import sim.tello as simtello
+from mission.tello import TelloVehicle, parse_address, rc_from_velocity
+from mission.tello_link import TelloLink, TelloRefused, TelloTimeout, classify_reply, parse_state
+from mission.tello_pose import MissionPadPose, MocapMavlinkPose, MocapUdpJsonPose, PadLocation, pose_from_pad
+from mission.vehicle import CommandDenied, Phase
+from sim.tello import EmulatedTello, Faults, Pad, TelloEmulator
+
+LINE = (b"mid:3;x:12;y:-7;z:95;mpry:0,0,-30;pitch:1;roll:-2;yaw:45;vgx:3;vgy:-1;vgz:0;templ:63;temph:65;"
+        b"tof:105;h:95;bat:77;baro:101.25;time:12;agx:-5.00;agy:3.00;agz:-998.00;\r\n")
+
+
+# -- pure parts ---------------------------------------------------------------------
+
+
+def test_parse_state() -> None:
+    st = parse_state(LINE, received=5.0)
+    assert (st.mid, st.x, st.y, st.z, st.mpry) == (3, 12, -7, 95, (0, 0, -30))
+    assert (st.yaw, st.vgx, st.h, st.bat, st.time, st.received) == (45, 3, 95, 77, 12, 5.0)
+    assert st.baro == pytest.approx(101.25) and st.agz == pytest.approx(-998.0) and st.pad_detected
+    assert parse_state(b"ok") is None
+    assert parse_state(b"\xff\xfe garbage") is None
+    assert parse_state(LINE.replace(b"h:95", b"h:abc")) is None  # a half-parsed pose is worse than none
+    assert parse_state(LINE.replace(b"baro:101.25", b"baro:nan")) is None
+    assert parse_state(b"bat:80;") is None  # not a state line
+    assert parse_state(LINE + b"newkey:1;").bat == 77  # unknown keys are ignored
+
+
+def test_classify_reply() -> None:
+    assert classify_reply("ok") == "ok" and classify_reply("OK\r\n") == "ok"
+    assert classify_reply("error Motor stop") == "error" and classify_reply("unknown command: x") == "error"
+    assert classify_reply("87") == "value" and classify_reply("100.0") == "value"
+
+
+@pytest.mark.parametrize(
+    ("v", "heading", "expect"),
+    [
+        ((0.0, 0.5), math.pi / 2, (0, 50)),  # facing north: north is forward
+        ((0.5, 0.0), math.pi / 2, (50, 0)),  # east is to the right
+        ((0.0, 0.5), 0.0, (-50, 0)),  # facing east: north is to the left
+        ((-0.3, 0.0), math.pi, (0, 30)),  # facing west: west is forward
+        ((0.0, 0.0), 1.0, (0, 0)),
+    ],
+)
+def test_rc_from_velocity(v, heading, expect) -> None:
+    assert rc_from_velocity(np.array(v), heading, top_speed=1.0) == expect
+
+
+def test_rc_saturates_keeping_direction() -> None:
+    a, b = rc_from_velocity(np.array([2.0, 1.0]), math.pi / 2, top_speed=1.0)
+    assert (a, b) == (100, 50)
+    a, b = rc_from_velocity(np.array([0.1, 0.1]), math.pi / 4, top_speed=0.5)
+    assert (a, b) == (0, 28)
+
+
+def test_pose_from_pad_inverts_the_emulator() -> None:
+    pad = Pad(2, 1.2, 0.4, math.radians(30))
+    d = EmulatedTello(east=1.35, north=0.2, heading=math.radians(100), pads=[pad])
+    d.pos[2] = 0.9
+    d.mon = True
+    st = parse_state(d.state_line(), received=1.0)
+    p = pose_from_pad(PadLocation(2, 1.2, 0.4, math.radians(30)), st)
+    assert (p.east, p.north, p.alt) == pytest.approx((1.35, 0.2, 0.9), abs=0.01)
+    assert math.degrees(p.heading) == pytest.approx(100, abs=1)
+
+
+def test_repeated_pad_ids_pick_the_nearest() -> None:
+    pads = [PadLocation(1, 0.0, 0.0), PadLocation(1, 2.0, 0.0)]
+    src = MissionPadPose(pads, start={"a": (1.9, 0.1), "b": (0.1, 0.0)})
+    st = parse_state(LINE.replace(b"mid:3", b"mid:1"), received=0.0)
+    src.feed_state("a", st)
+    src.feed_state("b", st)
+    assert src.pose("a").east == pytest.approx(2.12) and src.pose("b").east == pytest.approx(0.12)
+    src.feed_state("a", parse_state(LINE.replace(b"mid:3", b"mid:7")))  # a pad not in the layout
+    assert src.unknown_pad == 1 and src.pose("a").east == pytest.approx(2.12)
+
+
+def test_parse_address() -> None:
+    assert parse_address("tello://192.168.1.21") == ("192.168.1.21", 8889)
+    assert parse_address("127.0.0.1:18889") == ("127.0.0.1", 18889)
+    with pytest.raises(ValueError):
+        parse_address("tello://:5")
+
+
+# -- on loopback --------------------------------------------------------------------------
+
+
+@pytest.fixture
+def rig():
+    """Two emulated drones on one IP, one link; yields (emu, drones, link, channels)."""
+    link = TelloLink("127.0.0.1", 0, 0, None)
+    drones = [EmulatedTello(east=0.3, north=0.3, battery=87.5, index=0, pads=[Pad(1, 0.3, 0.3)]),
+              EmulatedTello(east=1.0, north=0.3, battery=55.5, index=1, pads=[Pad(1, 0.3, 0.3)])]
+    emu = TelloEmulator(drones, [("127.0.0.1", 0)] * 2, state_port=link.state_port, renderer=None).start()
+    chans = [link.add(f"t{k}", a) for k, a in enumerate(emu.addresses)]
+    yield emu, drones, link, chans
+    emu.stop()
+    link.close()
+
+
+def test_replies_and_state_told_apart_by_source_address(rig) -> None:
+    emu, drones, link, (a, b) = rig
+    assert a.send("command") == "ok" and b.send("command") == "ok"
+    assert a.send("battery?") == "87" and b.send("battery?") == "55"
+    deadline = time.monotonic() + 2
+    while (a.state is None or b.state is None) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert a.state.bat == 87 and b.state.bat == 55
+    with pytest.raises(TelloRefused):
+        a.send("land")  # on the ground: "error Motor stop"
+    assert a.stats["refused"] == 1 and link.unmatched == 0
+
+
+def test_lost_replies_are_resent_then_given_up(rig) -> None:
+    emu, drones, link, (a, _) = rig
+    a.send("command")
+    drones[0].faults.drop_reply = 1.0 - 1e-9
+    n = len(drones[0].commands)
+    with pytest.raises(TelloTimeout):
+        a.send("battery?", timeout=0.2, retries=2)
+    assert len(drones[0].commands) - n == 3 and a.stats["timeouts"] == 3
+
+
+def test_garbled_replies_are_retried(rig) -> None:
+    emu, drones, link, (a, _) = rig
+    a.send("command")
+    drones[0].faults.garbage_reply = 0.5
+    replies = [a.send("battery?", timeout=0.3, retries=6) for _ in range(10)]
+    assert replies == ["87"] * 10 and a.stats["bad_replies"] > 0
+
+
+def _vehicle(chan, drones, **kw) -> TelloVehicle:
+    pose = MissionPadPose([PadLocation(1, 0.3, 0.3), PadLocation(2, 1.0, 0.3)], start={chan.name: (0.3, 0.3)})
+    return TelloVehicle(chan, pose, start=(drones[0].east, drones[0].north), **kw)
+
+
+@pytest.mark.slow
+def test_keepalive_holds_a_hovering_drone_past_the_auto_land(rig, monkeypatch) -> None:
+    monkeypatch.setattr(simtello, "AUTO_LAND_AFTER", 1.5)  # the SDK's 15 s, shortened for the test
+    emu, drones, link, (a, b) = rig
+    v = _vehicle(a, drones, keepalive_s=0.4)
+    try:
+        v.connect(5)
+        v.arm(2)
+        v.takeoff(0.8, 15)
+        assert v.state().phase == Phase.HOLDING
+        # the other drone, with nobody keeping it alive, lands by itself
+        b.send("command")
+        b.send("takeoff", timeout=10, retries=0)
+        time.sleep(4.0)
+        assert drones[1].auto_landings == 1 and not drones[1].flying
+        assert drones[0].flying and drones[0].auto_landings == 0 and v.keepalives >= 5
+        assert v.state().position_valid and v.state().connected
+        v.land(10)
+        assert drones[0].landings == 1 and v.state().landed
+    finally:
+        v.close()
+
+
+@pytest.mark.slow
+def test_velocity_control_streams_rotated_rc(rig) -> None:
+    emu, drones, link, (a, _) = rig
+    v = _vehicle(a, drones)
+    try:
+        v.connect(5)
+        v.arm(2)
+        with pytest.raises(CommandDenied):
+            v.start_velocity_control(1)  # not in the air
+        v.takeoff(1.0, 15)
+        assert v.state().altitude == pytest.approx(1.0, abs=0.06)
+        v.start_velocity_control(1)
+        v.set_velocity(np.array([0.3, 0.0]))  # east
+        time.sleep(1.5)
+        s = v.state()
+        assert s.phase == Phase.VELOCITY and s.velocity[0] == pytest.approx(0.3, abs=0.1)
+        assert drones[0].rc == (30, 0, 0, 0)  # facing north: east is stick right
+        v.hold(2)
+        assert drones[0].rc == (0, 0, 0, 0)
+        assert drones[0].pos[0] > 0.6
+        assert np.allclose(v.state().position, drones[0].pos[:2], atol=0.03)
+        v.land(10)
+    finally:
+        v.close()
+
+
+@pytest.mark.slow
+def test_a_silent_drone_is_not_kept_alive(rig, monkeypatch) -> None:
+    monkeypatch.setattr(simtello, "AUTO_LAND_AFTER", 1.5)
+    emu, drones, link, (a, _) = rig
+    v = _vehicle(a, drones, keepalive_s=0.4, lost_link_s=1.0)
+    try:
+        v.connect(5)
+        v.arm(2)
+        v.takeoff(0.8, 15)
+        v.start_velocity_control(1)
+        drones[0].faults.silent = True  # it hears nothing and says nothing
+        time.sleep(1.6)
+        s = v.state()
+        assert not s.connected and s.mode == "lost"
+        deadline = time.monotonic() + 6
+        while drones[0].flying and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not drones[0].flying and drones[0].auto_landings == 1
+    finally:
+        v.close()
+
+
+@pytest.mark.slow
+def test_one_way_link_lands_on_the_blind_land(rig) -> None:
+    emu, drones, link, (a, _) = rig
+    v = _vehicle(a, drones, lost_link_s=1.0)
+    try:
+        v.connect(5)
+        v.arm(2)
+        v.takeoff(0.8, 15)
+        drones[0].state_port_override = 9  # its state goes nowhere: we cannot hear it, it still hears us
+        deadline = time.monotonic() + 6
+        while drones[0].flying and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not drones[0].flying and drones[0].landings == 1 and "land" in drones[0].commands[-3:]
+    finally:
+        v.close()
+
+
+def test_mocap_json_pose() -> None:
+    src = MocapUdpJsonPose("127.0.0.1", 0)
+    try:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.sendto(b"not json", src.address)
+        s.sendto(json.dumps({"bodies": [{"name": "t1", "x": 0.4, "y": 0.9, "z": 1.1, "yaw": 0.5},
+                                        {"name": "t2", "x": 1.0, "y": 0.2}]}).encode(), src.address)
+        s.sendto(json.dumps({"name": "t3", "x": "nan", "y": 0}).encode(), src.address)
+        deadline = time.monotonic() + 2
+        while src.pose("t2") is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.05)
+        p = src.pose("t1")
+        assert (p.east, p.north, p.alt, p.heading) == (0.4, 0.9, 1.1, 0.5)
+        assert src.pose("t2").alt is None and src.pose("t2").heading is None
+        assert src.pose("t3") is None and src.bad_datagrams == 2
+        s.close()
+    finally:
+        src.close()
+
+
+def test_mocap_mavlink_pose() -> None:
+    from pymavlink import mavutil
+
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind(("127.0.0.1", 0))
+    port = probe.getsockname()[1]
+    probe.close()
+    src = MocapMavlinkPose(f"udpin:127.0.0.1:{port}", {"t1": 7, "t2": 8})
+    try:
+        tx7 = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=7, dialect="common")
+        tx8 = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=8, dialect="common")
+        tx9 = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=9, dialect="common")
+        yaw = math.radians(30)  # NED yaw: 30 deg east of north -> heading 60 deg from east
+        q = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+        deadline = time.monotonic() + 3
+        while (src.pose("t1") is None or src.pose("t2") is None) and time.monotonic() < deadline:
+            tx7.mav.att_pos_mocap_send(0, q, 0.9, 0.4, -1.1)  # NED: north 0.9, east 0.4, up 1.1
+            tx8.mav.odometry_send(0, 1, 0, 0.2, 1.0, -0.8, q, 0, 0, 0, 0, 0, 0, [math.nan] * 21, [math.nan] * 21)
+            tx9.mav.att_pos_mocap_send(0, q, 5, 5, 5)
+            time.sleep(0.05)
+        p = src.pose("t1")
+        assert (p.east, p.north, p.alt) == pytest.approx((0.4, 0.9, 1.1))
+        assert math.degrees(p.heading) == pytest.approx(60.0)
+        p2 = src.pose("t2")
+        assert (p2.east, p2.north, p2.alt) == pytest.approx((1.0, 0.2, 0.8))
+        assert src.ignored > 0  # system 9 is nobody's
+        for t in (tx7, tx8, tx9):
+            t.close()
+    finally:
+        src.close()
+
+
+@pytest.mark.slow
+def test_capture_saves_the_video_frame_at_its_pose(tmp_path) -> None:
+    from sim.tello_video import FloorRenderer
+
+    pads = [Pad(1, 0.5, 0.5)]
+    renderer = FloorRenderer((0, 0, 1.0, 1.0), size=(320, 240), pads=[(1, 0.5, 0.5, 0.0)])
+    link = TelloLink("127.0.0.1", 0, 0, 0)
+    drone = EmulatedTello(east=0.55, north=0.45, pads=pads)
+    emu = TelloEmulator([drone], [("127.0.0.1", 0)], state_port=9, video_port=9, renderer=renderer, fps=10).start()
+    chan = link.add("t0", emu.addresses[0])
+    v = TelloVehicle(chan, MissionPadPose([PadLocation(1, 0.5, 0.5)]), start=(0.55, 0.45), camera=True,
+                     capture_dir=tmp_path)
+    try:
+        v.connect(5)  # redirects state and video to the link's free ports with `port`
+        assert drone.downvision and drone.streaming and drone.state_port_override == link.state_port
+        v.arm(2)
+        v.takeoff(1.0, 15)
+        v.hold(2)
+        time.sleep(0.5)
+        v.trigger_capture()
+        deadline = time.monotonic() + 5
+        while not v.captures() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        (rec,) = v.captures()
+        assert rec.ok and rec.file_url.startswith("file://")
+        import cv2
+
+        img = cv2.cvtColor(cv2.imread(rec.file_url[len("file://"):]), cv2.COLOR_BGR2RGB)
+        meta = json.loads((tmp_path / "t0_001.json").read_text())
+        truth = renderer(*drone.pos, drone.heading)
+        mse = float(np.mean((img.astype(float) - truth.astype(float)) ** 2))
+        assert 10 * math.log10(255**2 / mse) > 25.0  # the photo is the view from where the drone is
+        assert (meta["east"], meta["north"]) == pytest.approx((drone.pos[0], drone.pos[1]), abs=0.015)
+        assert rec.position == pytest.approx((meta["east"], meta["north"]))
+        v.land(10)
+    finally:
+        v.close()
+        emu.stop()
+        link.close()
