@@ -164,6 +164,7 @@ class Coverage:
         self.phi = density(self.nodes)
         self.weights = self.areas * self.phi
         self.total_mass = float(self.weights.sum())
+        self._wx, self._wy = self.weights * self.nodes[:, 0], self.weights * self.nodes[:, 1]
 
     @staticmethod
     def _quadrature(region: Region, res: int) -> tuple[NDArray, NDArray, tuple[float, float]]:
@@ -205,12 +206,20 @@ class Coverage:
 
     # -- integrals ---------------------------------------------------------------------
     def _covered_fraction(self, P: NDArray, d: NDArray, idx: NDArray) -> NDArray:
-        """Fraction of each node's pixel with max(d1, d2) <= r (box filter across d2 = r)."""
+        """Fraction of each node's pixel with max(d1, d2) <= r (box filter across d2 = r).
+
+        Only nodes within half a pixel diagonal of the circle d2 = r can be cut by it;
+        every other node is wholly in or out.
+        """
         d2 = d[:, 1]
-        safe = np.maximum(d2, 1e-15)
-        normal = (self.nodes - P[idx[:, 1]]) / safe[:, None]
+        s = self.radius - d2
+        c = (s > 0).astype(float)
         hx, hy = self.pixel
-        return _box_coverage(self.radius - d2, hx * np.abs(normal[:, 0]), hy * np.abs(normal[:, 1]))
+        band = np.flatnonzero(np.abs(s) < 0.5 * (hx + hy))
+        if len(band):
+            normal = (self.nodes[band] - P[idx[band, 1]]) / np.maximum(d2[band], 1e-15)[:, None]
+            c[band] = _box_coverage(s[band], hx * np.abs(normal[:, 0]), hy * np.abs(normal[:, 1]))
+        return c
 
     def evaluate(self, P: ArrayLike) -> Evaluation:
         """Costs H_h, H_g and the per-agent masses and additive centroids of configuration P.
@@ -232,9 +241,10 @@ class Coverage:
         c = self._covered_fraction(P, d, idx)
         H_g = float(w @ g)
         H_h = float(w @ (c * g + (1.0 - c) * self.penalty))
-        masses = np.bincount(idx[:, 0], w, n) + np.bincount(idx[:, 1], w, n)
-        mx = np.bincount(idx[:, 0], w * self.nodes[:, 0], n) + np.bincount(idx[:, 1], w * self.nodes[:, 0], n)
-        my = np.bincount(idx[:, 0], w * self.nodes[:, 1], n) + np.bincount(idx[:, 1], w * self.nodes[:, 1], n)
+        both = idx.ravel()  # each node counts for its nearest and its second-nearest agent
+        masses = np.bincount(both, np.repeat(w, 2), n)
+        mx = np.bincount(both, np.repeat(self._wx, 2), n)
+        my = np.bincount(both, np.repeat(self._wy, 2), n)
         with np.errstate(invalid="ignore", divide="ignore"):
             C = np.c_[mx, my] / masses[:, None]
         empty = masses <= 0

@@ -227,7 +227,7 @@ class GaussianMixture:
             raise InputError(f"fit: components must be >= 1, got {components}")
         ks = [components] if components is not None else list(range(1, max_components + 1))
         n_par = lambda k: 4 * k + int(fit_floor)  # noqa: E731
-        ks = [k for k in ks if n_par(k) < len(y)] or ([components] if components else [])
+        ks = [k for k in ks if n_par(k) < len(y)]
         if not ks:
             raise InputError(f"fit: {len(y)} measurements are too few for a Gaussian fit")
         if np.ptp(X[:, 0]) <= 0 or np.ptp(X[:, 1]) <= 0:

@@ -65,11 +65,12 @@ class Region:
         V = V[keep]
         if len(V) < 3:
             raise InputError("region needs at least three distinct vertices")
+        x, y = V[:, 0], V[:, 1]
+        if abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) <= 2 * _EPS:
+            raise InputError("region polygon is degenerate (zero area)")
         poly = shapely.Polygon(V)
         if not poly.is_valid:
             raise InputError(f"region polygon is not simple: {shapely.is_valid_reason(poly)}")
-        if poly.area <= _EPS:
-            raise InputError("region polygon is degenerate (zero area)")
         if poly.exterior.is_ccw is False:
             V = V[::-1]
             poly = shapely.Polygon(V)

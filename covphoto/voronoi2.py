@@ -135,7 +135,12 @@ def second_order_cells(P: NDArray[np.float64], region: Region) -> list[Cell]:
         for w in others(i, j):
             for v in (i, j):
                 a = 2.0 * (P[w] - P[v])
-                if np.allclose(a, 0):  # coincident agents: the bisector is the whole plane
+                if np.abs(a).max() <= 1e-12 * scale:
+                    # Coincident agents tie everywhere; the lower index counts as nearer,
+                    # so the cells still partition Q.
+                    if w < v:
+                        V = V[:0]
+                        break
                     continue
                 b = sq[w] - sq[v]
                 planes.append((w, a, b))
