@@ -5,6 +5,7 @@ One :class:`TelloVehicle` per drone, all on one shared :class:`TelloLink`
 story of a flight, as the fleet loop drives it:
 
 1. ``connect``: ``command`` (enter SDK mode), wait for the state stream;
+   ``speed 50`` for the altitude moves;
    ``mon`` + ``mdirection 0`` when positions come from mission pads;
    ``streamon`` + ``downvision 1`` when it takes photos; wait for a pose.
 2. ``arm``: a Tello has no separate arming; check the battery (``battery?``
@@ -52,6 +53,7 @@ log = logging.getLogger(__name__)
 TAKEOFF_REPLY_S = 10.0  # s: "takeoff" answers once it hovers (a few seconds)
 LAND_REPLY_S = 8.0  # s: "land" answers on the ground
 KEEPALIVE_S = 5.0  # well inside the SDK's 15 s auto-land
+MOVE_SPEED_CM = 50  # cm/s for up/down (``speed``), gentle near the floor
 
 
 def rc_from_velocity(velocity: np.ndarray, heading: float, top_speed: float) -> tuple[int, int]:
@@ -289,6 +291,8 @@ class TelloVehicle(Vehicle):
             self._command(f"port {link.state_port} {link.video_port or 11111}")
         if not wait_until(self.clock, lambda: self.channel.state is not None, max(0.1, deadline - self.clock.now())):
             raise VehicleTimeout(f"{self.name}: no state stream on UDP {link.state_port} within {timeout:g} s")
+        # up/down moves at a known speed, so their reply timeouts are known
+        self._command(f"speed {MOVE_SPEED_CM}")
         if isinstance(self.pose_source, MissionPadPose):
             self._command("mon")
             self._command("mdirection 0")
@@ -385,7 +389,7 @@ class TelloVehicle(Vehicle):
                 break
             cm = int(min(500, max(20, round(abs(diff) * 100))))
             word = "up" if diff > 0 else "down"
-            expect = cm / 100.0 / 0.5 + 3.0  # at the SDK's slowest default move speed, plus margin
+            expect = cm / MOVE_SPEED_CM + 3.0  # at the speed set on connect, plus margin
             try:
                 self._command(f"{word} {cm}", timeout=max(1.0, min(expect, deadline - self.clock.now())), retries=0)
             except VehicleError as exc:
