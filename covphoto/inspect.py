@@ -422,8 +422,15 @@ def _max_scalar(rows: Rows) -> float | None:
     return round(max(vals), 6) if vals else None
 
 
+AIRBORNE_M = 0.2  # vehicles below this altitude (on the ground) do not count for separation
+
+
 def _track_separation(tracks: list[tuple[float, str, np.ndarray]], rec: Recording) -> float:
-    """Minimum 3D distance between vehicles over time (latest position of each, until it is dropped)."""
+    """Minimum horizontal distance between airborne vehicles over time.
+
+    The latest position of each vehicle counts until it is dropped, and only
+    while it is above ``AIRBORNE_M``: the same rule as the fleet's own record.
+    """
     drop_time: dict[str, float] = {}
     for path, rows in rec.under("/events/dropped").items():
         vid = _vehicle_of(path, "dropped")
@@ -439,7 +446,7 @@ def _track_separation(tracks: list[tuple[float, str, np.ndarray]], rec: Recordin
             _, vid, p = tracks[k]
             latest[vid] = p
             k += 1
-        live = [p for vid, p in latest.items() if drop_time.get(vid, math.inf) > t]
+        live = [p[:2] for vid, p in latest.items() if drop_time.get(vid, math.inf) > t and p[2] > AIRBORNE_M]
         if len(live) >= 2:
             best = min(best, _min_pairwise(np.asarray(live)))
     return best

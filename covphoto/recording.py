@@ -130,7 +130,9 @@ def add_args(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
 
     These are rerun's own script flags (``rr.script_add_args``: ``--save``,
     ``--connect``, ``--url``, ``--serve``, ``--headless``, ``--stdout``) plus
-    ``--no-rrd`` and ``--runs-dir``, in an argument group of their own.
+    ``--no-rrd`` and ``--runs-dir``, in an argument group of their own. A flag the
+    command already defines is left to the command (``fly --connect URL`` names
+    vehicle links; ``--url`` then alone streams to a viewer).
 
     Parameters
     ----------
@@ -143,7 +145,15 @@ def add_args(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
         "recording (rerun)",
         "By default the run is recorded to RUNS_DIR/<command>-<time>.rrd; no viewer is spawned.",
     )
-    rr.script_add_args(group)  # type: ignore[arg-type]  # an argument group has add_argument too
+    # Take rerun's own definitions, but leave a command its own flag where names clash
+    # (``fly --connect`` names vehicle links; there ``--url`` alone reaches a viewer).
+    rerun_flags = argparse.ArgumentParser(add_help=False)
+    rr.script_add_args(rerun_flags)
+    taken = parser._option_string_actions
+    for action in rerun_flags._actions:
+        if any(opt in taken for opt in action.option_strings) or any(a.dest == action.dest for a in parser._actions):
+            continue
+        group._add_action(action)
     group.add_argument("--no-rrd", action="store_true", help="don't write the default .rrd file")
     group.add_argument(
         "--runs-dir",
@@ -228,7 +238,8 @@ def open(  # noqa: A001  # module-level verb, as in ``recording.open(args, ...)`
             path = Path(get("save")) if get("save") else default_path(get("runs_dir") or "runs", command)
             path.parent.mkdir(parents=True, exist_ok=True)
             sinks.append(rr.FileSink(str(path)))
-        if get("connect") or get("url"):
+        # ``is True``: a command may own ``--connect`` for something else (fly's vehicle links).
+        if get("connect") is True or get("url"):
             sinks.append(rr.GrpcSink(get("url")))
         if get("serve"):
             server = rr.GrpcServerSink()

@@ -124,7 +124,8 @@ def test_flight_summary_counts_modes_failsafes_drops_and_separation(tmp_path):
     rng = np.random.default_rng(1)
     closest = np.inf
     for k, t in enumerate(np.arange(0.0, 6.0, 0.05)):
-        P = np.array([[0.2, 0.2, 1.5], [1.3, 0.2, 1.5], [0.2 + 0.15 * t, 1.2 - 0.1 * t, 1.5]])
+        alt = 0.0 if t < 0.5 else 1.5
+        P = np.array([[0.2, 0.2, alt], [1.3, 0.2, alt], [0.2 + 0.15 * t, 1.2 - 0.1 * t, alt]])
         P[:, :2] += rng.normal(scale=0.001, size=(3, 2))
         live = [0, 1] if t >= 4.0 else [0, 1, 2]
         for i in live:
@@ -133,7 +134,9 @@ def test_flight_summary_counts_modes_failsafes_drops_and_separation(tmp_path):
                 mode = "AUTO.RTL"
             rec.log_vehicle(t, i + 1, P[i], 0.1, mode, True, not (i == 2 and t >= 3.5))
         Q = P[live]
-        closest = min(closest, min(np.linalg.norm(Q[a] - Q[b]) for a in range(len(Q)) for b in range(a + 1, len(Q))))
+        if t >= 0.5:  # airborne from here on; horizontal distances count
+            Q = Q[:, :2]
+            closest = min(closest, min(np.linalg.norm(Q[a] - Q[b]) for a in range(len(Q)) for b in range(a + 1, len(Q))))
     rec.log_event(3.0, "Failsafe enabled: low battery", "WARNING", vehicle=2, kind="statustext")
     rec.log_event(4.0, "vehicle 3 dropped: no heartbeat for 3 s", "WARN", vehicle=3, kind="dropped")
     rec.close(announce=False)

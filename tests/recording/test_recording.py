@@ -168,3 +168,13 @@ def test_images_point_cloud_and_table(tmp_path):
     assert pc.list_value_length(col).to_pylist() == [123]
     doc = _column(_chunks(path, "/comparison"), "TextDocument:text")
     assert "| grid | 123 |" in doc[0][0]
+
+
+def test_a_command_keeps_its_own_connect_flag(tmp_path):
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--connect", action="append", default=None, help="vehicle link URL")
+    recording.add_args(parser)
+    args = parser.parse_args(["--connect", "udpin://127.0.0.1:14540", "--save", str(tmp_path / "f.rrd")])
+    assert args.connect == ["udpin://127.0.0.1:14540"] and args.url is None
+    rec = recording.open(args, "covphoto", "fly")  # the link list is not taken for a viewer address
+    assert rec.close(announce=False) == tmp_path / "f.rrd"

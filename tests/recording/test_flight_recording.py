@@ -1,0 +1,129 @@
+"""A simulated PX4 fleet flown by mission.Fleet, recorded, read back with rerun.chunk and inspected.
+
+The test composes sim + mission + recording (as ``covphoto fly --sim`` does):
+an observer samples every vehicle's state at the fleet rate into the recorder,
+the fleet's 1 Hz cycle hook logs agents and costs, and the captures are logged
+at their poses after the run. ``covphoto inspect --json`` must then agree with
+the fleet's own result (what ``covphoto fly --json`` prints).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import threading
+from urllib.parse import urlparse
+
+import numpy as np
+import pytest
+from rerun.chunk import RrdReader
+
+from covphoto import cli, recording
+
+pytest.importorskip("mission.fly")
+
+
+def _observe(rec: recording.Recorder, fleet, clock, t0: float, stop: threading.Event, hz: float) -> None:
+    """Sample every vehicle at ``hz``: states, STATUSTEXT, drops (what the fleet loop should log itself)."""
+    from mission.offboard import Step
+
+    last_msgs: dict[str, tuple] = {}
+    dropped: set[str] = set()
+    while not stop.is_set():
+        t = clock.now() - t0
+        for r in fleet.runners:
+            s = r.vehicle.state()
+            if s.position is not None:
+                speed = 0.0 if s.velocity is None else float(np.linalg.norm(s.velocity))
+                rec.log_vehicle(t, s.name, (*s.position, s.altitude or 0.0), speed, s.mode, s.armed, s.connected)
+            msgs, prev = tuple(s.messages), last_msgs.get(s.name, ())
+            overlap = next((k for k in range(min(len(prev), len(msgs)), -1, -1) if prev[len(prev) - k:] == msgs[:k]), 0)
+            for text in msgs[overlap:]:
+                rec.log_event(t, text, "INFO", vehicle=s.name, kind="statustext")
+            last_msgs[s.name] = msgs
+            if r.step == Step.DROPPED and s.name not in dropped:
+                dropped.add(s.name)
+                rec.log_event(t, f"{s.name} dropped: {r.error}", "WARN", vehicle=s.name, kind="dropped")
+        stop.wait(1.0 / hz)
+
+
+@pytest.mark.slow
+def test_simulated_flight_recording_agrees_with_the_fleet(tmp_path, capsys):
+    import cv2
+
+    from mission.backends import open_vehicles
+    from mission.clock import MonotonicClock
+    from mission.config import build_coverage, default_mission
+    from mission.fleet import Fleet
+    from mission.fly import simulated_fleet
+
+    rrd = tmp_path / "fly.rrd"
+    parser = argparse.ArgumentParser()
+    recording.add_args(parser)
+    rec = recording.open(parser.parse_args(["--save", str(rrd)]), "covphoto", "fly")
+
+    cfg = default_mission().with_overrides(converge_timeout_s=15.0)
+    coverage = build_coverage(cfg)
+    clock = MonotonicClock()
+    stop = threading.Event()
+    rec.log_region(cfg.vertices)
+    rec.log_density(coverage.density, coverage.region)
+    cycle = {"k": 0}
+
+    def on_cycle(info: dict) -> None:
+        costs = {"H_h": info["H_h"], "H_g": info["H_g"], "upper": info["H_g"] / coverage.beta**2}
+        rec.log_step(cycle["k"], info["positions"], costs=costs, radius=cfg.radius, time=clock.now() - t0,
+                     labels=info["names"])
+        cycle["k"] += 1
+
+    with simulated_fleet(3, cfg) as (_sim, cfg):
+        vehicles, close = open_vehicles(cfg, clock)
+        try:
+            fleet = Fleet(vehicles, cfg, coverage, clock=clock, on_cycle=on_cycle)
+            t0 = clock.now()
+            observer = threading.Thread(target=_observe, args=(rec, fleet, clock, t0, stop, cfg.rate_hz), daemon=True)
+            observer.start()
+            result = fleet.run()
+        finally:
+            stop.set()
+            observer.join(timeout=5)
+            close()
+    t_end = clock.now() - t0
+    for c in result.captures:
+        path = urlparse(c.file_url).path if c.file_url.startswith("file:") else c.file_url
+        img = cv2.imread(path) if path else None
+        if img is None or c.position is None:
+            continue
+        pose = np.eye(4)
+        pose[:3, :3] = np.diag([1.0, -1.0, -1.0])  # nadir camera: looks down, image up is north
+        pose[:3, 3] = [c.position[0], c.position[1], c.relative_alt or cfg.altitude]
+        rec.log_image(c.vehicle, cv2.cvtColor(img, cv2.COLOR_BGR2RGB), pose, time=t_end)
+        rec.log_event(t_end, f"{c.vehicle} captured image {c.index}", vehicle=c.vehicle, kind="capture")
+    rec.close(announce=False)
+    out = result.to_dict()
+
+    # Content, straight from rerun's reader.
+    paths = set(RrdReader(rrd).store().schema().entity_paths())
+    names = sorted(out["vehicles"])
+    for n in names:
+        assert {f"/world/vehicles/{n}", f"/vehicles/{n}/speed", f"/vehicles/{n}/mode", f"/vehicles/{n}/armed",
+                f"/vehicles/{n}/link"} <= paths
+    assert {"/world/agents", "/costs/H_h", "/world/region", "/world/density"} <= paths
+    assert any(p.startswith("/events/statustext/") for p in paths)
+
+    # inspect --json agrees with the fleet's own result.
+    assert cli.main(["inspect", str(rrd), "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["complete"]
+    assert s["vehicles"] == names
+    assert s["captures"] == len(out["captures"]) == len([c for c in result.captures if c.file_url])
+    assert s["duration_s"] == pytest.approx(out["duration_s"], abs=1.0)
+    assert s["min_separation_m"] == pytest.approx(out["min_separation"], abs=0.05)
+    for n in names:
+        v, st = out["vehicles"][n], s["vehicle_states"][n]
+        np.testing.assert_allclose(st["final_position"][:2], v["position"], atol=0.05)
+        assert st["mode"] == v["mode"] and st["armed"] == v["armed"]
+    modes = {(m["vehicle"], m["to"]) for m in s["mode_changes"]}
+    for n in names:
+        assert (n, "OFFBOARD") in modes  # every vehicle went under velocity control
+    assert s["dropped"] == []
