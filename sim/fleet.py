@@ -30,7 +30,7 @@ import tempfile
 import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import numpy as np
@@ -513,7 +513,7 @@ class SimFleet:
             img = np.asarray(renderer(req.east, req.north, req.alt, req.yaw))
             if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
                 raise ValueError(f"renderer returned {img.shape} {img.dtype}, expected (H, W, 3) uint8")
-            path = os.path.abspath(os.path.join(self.image_dir, f"sys{req.sysid:03d}_img{req.image_index:05d}.jpg"))
+            path = os.path.abspath(os.path.join(self.image_dir, f"sys{req.sysid:03d}_img{req.image_index:05d}.png"))
             if not cv2.imwrite(path, img):
                 raise OSError(f"could not write {path}")
             req.path, req.ok = path, True
