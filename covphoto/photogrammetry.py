@@ -17,8 +17,10 @@ from its defaults, each for a reason seen on nadir images of a synthetic world
   largest must not depend on a threshold that silently drops it.
 
 Every random choice is seeded (``pycolmap.set_random_seed``, the RANSAC seed of
-two-view verification, the mapper, triangulator and pipeline seeds) and mapping
-runs on one thread, so the same images give the same model.
+two-view verification, the mapper, triangulator and pipeline seeds) and every
+stage runs on one thread (with two extraction or matching threads, pycolmap
+4.2.1 was seen to return slightly different points from the same images), so
+the same images give the same model, bit for bit.
 """
 
 from __future__ import annotations
@@ -154,7 +156,7 @@ def _empty(n: int, names: list[str], message: str, t0: float, features: dict[str
 
 
 def reconstruct(image_dir: str | os.PathLike, work_dir: str | os.PathLike, camera_params: str | None = None,
-                seed: int = 0, num_threads: int = 2, max_features: int = 8192,
+                seed: int = 0, num_threads: int = 1, max_features: int = 8192,
                 min_model_size: int = 2) -> ReconstructionResult:
     """Reconstruct the images in ``image_dir`` with pycolmap; write the database, models and PLY to ``work_dir``.
 
@@ -170,7 +172,10 @@ def reconstruct(image_dir: str | os.PathLike, work_dir: str | os.PathLike, camer
     seed : int
         Seed of every random choice.
     num_threads : int
-        Threads for feature extraction and matching (mapping uses one).
+        Threads for feature extraction.  Only 1 (the default) is repeatable:
+        with more, pycolmap 4.2.1 was seen to give slightly different models
+        from the same images.  Matching and mapping always use one thread
+        (two-view RANSAC draws from a per-thread generator).
     max_features : int
         SIFT keypoints kept per image.
     min_model_size : int
@@ -222,7 +227,9 @@ def reconstruct(image_dir: str | os.PathLike, work_dir: str | os.PathLike, camer
         return _empty(len(names), names, "one image cannot be reconstructed", t0, features)
 
     matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = num_threads
+    # one thread: two-view RANSAC draws from a per-thread generator, so with several
+    # threads the inliers of a pair depend on scheduling and the model is not repeatable
+    matching.num_threads = 1
     matching.use_gpu = False
     verify = pycolmap.TwoViewGeometryOptions()
     verify.detect_watermark = False
@@ -268,7 +275,10 @@ def reconstruct(image_dir: str | os.PathLike, work_dir: str | os.PathLike, camer
 
 
 def load_points(work_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Points (N, 3), colours (N, 3) uint8 and camera centres (M, 3) of the largest model in ``work_dir``."""
+    """Points (N, 3), colours (N, 3) uint8 and camera centres (M, 3) of the largest model in ``work_dir``.
+
+    Camera centres are in the order of the registered images' names.
+    """
     import pycolmap
 
     best, key = None, (-1, -1)
@@ -284,5 +294,6 @@ def load_points(work_dir: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np
     pts = best.points3D.values() if hasattr(best.points3D, "values") else best.points3D
     xyz = np.array([p.xyz for p in pts]).reshape(-1, 3)
     rgb = np.array([p.color for p in pts], dtype=np.uint8).reshape(-1, 3)
-    centres = np.array([best.images[i].projection_center() for i in best.reg_image_ids()]).reshape(-1, 3)
+    ids = sorted(best.reg_image_ids(), key=lambda i: best.images[i].name)
+    centres = np.array([best.images[i].projection_center() for i in ids]).reshape(-1, 3)
     return xyz, rgb, centres

@@ -161,8 +161,7 @@ def run(args: argparse.Namespace) -> int:
     rec = open_recording(args, "compare")
     t0 = time.perf_counter()
     for name in CONFIGS:
-        r = reconstruct(dirs[name], out / "colmap" / name, camera_params=camera.colmap_params, seed=args.seed,
-                        num_threads=2)
+        r = reconstruct(dirs[name], out / "colmap" / name, camera_params=camera.colmap_params, seed=args.seed)
         progress.step(1, f"reconstructed {name}")
         if r.message:
             log.warning("%s: %s", name, r.message)

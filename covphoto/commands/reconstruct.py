@@ -43,7 +43,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera", metavar="FX,FY,CX,CY",
                         help="known PINHOLE intrinsics in pixels, held fixed (default: COLMAP estimates them)")
     parser.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
-    parser.add_argument("--threads", type=int, default=2, help="extraction/matching threads (default 2)")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="feature extraction threads (default 1; only 1 gives a repeatable model)")
     parser.add_argument("--min-model-size", type=int, default=2, help="smallest model kept, in images (default 2)")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     add_recording_args(parser)
