@@ -278,7 +278,7 @@ class SimFleet:
         if isinstance(faults, Faults) or faults is None:
             self._faults = {i: Faults(**vars(faults)) if faults else Faults() for i in range(n)}
         else:
-            self._faults = {i: faults.get(i, Faults()) for i in range(n)}
+            self._faults = {i: Faults(**vars(faults[i])) if i in faults else Faults() for i in range(n)}
         client_ports = ([offboard_base_port + i for i in range(n)] if offboard_base_port is not None
                         else free_udp_ports(n, host))
         self._gcs_port = (None if gcs_port is False else

@@ -276,3 +276,63 @@ def test_same_inputs_same_trajectory():
         b.run(2.0, vel_sp(1.0, 2.0, -0.5))
         return b.v.n, b.v.e, b.v.d
     assert trajectory() == trajectory()
+
+
+@pytest.mark.parametrize("main,sub,mode", [
+    (px4.MAIN_POSCTL, 0, px4.POSCTL), (px4.MAIN_AUTO, px4.SUB_LOITER, px4.LOITER),
+    (px4.MAIN_AUTO, px4.SUB_LAND, px4.LAND), (px4.MAIN_AUTO, px4.SUB_RTL, px4.RTL),
+])
+def test_do_set_mode_switches_to_the_px4_modes(main, sub, mode):
+    b = Bench()
+    fly_to_offboard(b)
+    assert b.command(ml.MAV_CMD_DO_SET_MODE, 129, main, sub) == ml.MAV_RESULT_ACCEPTED
+    assert b.v.mode == mode
+    b.inbox.clear()
+    b.run(1.05)
+    hb = [m for m in b.take("HEARTBEAT") if m.get_srcComponent() == 1][-1]
+    assert px4.decode_custom_mode(hb.custom_mode) == mode
+
+
+def test_do_set_mode_auto_takeoff_climbs_and_mode_without_custom_flag_is_unsupported():
+    b = Bench()
+    assert b.command(ml.MAV_CMD_DO_SET_MODE, 0, px4.MAIN_POSCTL) == ml.MAV_RESULT_UNSUPPORTED
+    assert b.command(ml.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ml.MAV_RESULT_ACCEPTED
+    assert b.command(ml.MAV_CMD_DO_SET_MODE, 129, px4.MAIN_AUTO, px4.SUB_TAKEOFF) == ml.MAV_RESULT_ACCEPTED
+    b.run(0.5)
+    assert b.v.landed_state == ml.MAV_LANDED_STATE_TAKEOFF
+    b.run(5.0)
+    assert b.v.mode == px4.LOITER and b.v.alt == pytest.approx(2.5, abs=0.1)
+
+
+def test_sys_status_health_bits_follow_gps_and_battery():
+    b = Bench()
+    b.run(0.05)
+    ss = b.take("SYS_STATUS")[-1]
+    gps, prearm = ml.MAV_SYS_STATUS_SENSOR_GPS, ml.MAV_SYS_STATUS_PREARM_CHECK
+    for bit in (ml.MAV_SYS_STATUS_SENSOR_3D_GYRO, ml.MAV_SYS_STATUS_SENSOR_3D_ACCEL, ml.MAV_SYS_STATUS_SENSOR_3D_MAG,
+                gps, prearm):
+        assert ss.onboard_control_sensors_present & bit and ss.onboard_control_sensors_health & bit
+    assert ss.battery_remaining == 100
+    b.v.gps_ok = False
+    b.inbox.clear()
+    b.run(0.25)
+    ss = b.take("SYS_STATUS")[-1]
+    assert not ss.onboard_control_sensors_health & gps and not ss.onboard_control_sensors_health & prearm
+    assert ss.onboard_control_sensors_present & gps
+
+
+def test_home_position_is_the_start():
+    b = Bench(start=(-12.0, 7.0))
+    b.run(0.05)
+    hp = b.take("HOME_POSITION")[-1]
+    gp = b.take("GLOBAL_POSITION_INT")[-1]
+    assert (hp.latitude, hp.longitude, hp.altitude) == (gp.lat, gp.lon, 488000)
+    assert (hp.x, hp.y, hp.z) == (0.0, 0.0, 0.0)
+
+
+def test_commands_for_other_systems_are_counted_and_ignored():
+    b = Bench()
+    b.send(b.tx.command_long_encode(9, 1, ml.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
+    assert not b.v.armed and b.v.stats["rx_other_system"] == 1 and not b.take("COMMAND_ACK")
+    b.send(b.tx.command_long_encode(1, 1, ml.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
+    assert b.v.armed
