@@ -393,3 +393,46 @@ def test_router_lets_one_client_hear_every_vehicle():
         assert [v.armed for v in fleet.vehicles] == [False, True, False]
         assert router.forwarded["to_clients"] > 100
     listen.close()
+
+
+def test_layouts():
+    from covphoto import Region, grid_configuration
+
+    from sim import layout_positions
+
+    region = Region.rectangle(0.0, 0.0, 1.5, 1.5)
+    assert np.allclose(layout_positions(4, "grid", region=region), grid_configuration(region, 4))
+    rnd = layout_positions(5, "random", seed=3, region=region)
+    assert region.contains(rnd).all() and np.allclose(rnd, layout_positions(5, "random", seed=3, region=region))
+    assert layout_positions(4, "grid", spacing=2.0).tolist() == [[0, 0], [2, 0], [0, 2], [2, 2]]
+    with pytest.raises(ValueError):
+        layout_positions(3, [[0, 0], [1, 1]])
+    with pytest.raises(ValueError):
+        layout_positions(2, "spiral")
+
+
+def test_runtime_battery_drain_and_gps_loss_through_the_fleet():
+    with SimFleet(2, params={"RTL_RETURN_ALT": 3.0, "MPC_TKO_SPEED": 3.0}) as fleet:
+        cs = [Client(e) for e in fleet.endpoints]
+        try:
+            for c in cs:
+                c.wait("HEARTBEAT")
+            fleet.set_gps(1, False)
+            assert cs[1].command(ml.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ml.MAV_RESULT_TEMPORARILY_REJECTED
+            c = cs[0]
+            assert c.command(ml.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ml.MAV_RESULT_ACCEPTED
+            assert c.command(ml.MAV_CMD_NAV_TAKEOFF, *([math.nan] * 7)) == ml.MAV_RESULT_ACCEPTED
+            c.wait("HEARTBEAT", 4.0, lambda m: m.get_srcComponent() == 1
+                   and px4.decode_custom_mode(m.custom_mode) == px4.LOITER)
+            fleet.drain_battery(0, 0.2, level=0.2)
+            msgs = c.collect(1.5)
+            texts = [m.text for m in msgs if m.get_type() == "STATUSTEXT"]
+            assert "Critical battery level!" in texts
+            modes = [px4.decode_custom_mode(m.custom_mode) for m in msgs
+                     if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1]
+            assert modes[-1] in (px4.RTL, px4.LAND)
+            ss = [m for m in msgs if m.get_type() == "SYS_STATUS"][-1]
+            assert ss.battery_remaining < 10
+        finally:
+            for c in cs:
+                c.close()
