@@ -383,17 +383,19 @@ def summarize(rec: Recording) -> dict[str, Any]:
     out["failsafes"] = sorted(failsafes, key=lambda f: (f["time"] is None, f["time"] or 0.0))
     out["dropped"] = dropped
 
-    # Minimum separation: agents at each step when the fleet loop logged them, else vehicle tracks.
+    # Minimum separation: vehicle tracks (telemetry at the fleet rate) when there are any,
+    # else the agents of every step (a plan).
     sep = math.inf
     source = None
-    pos_vals = agents.values("Points3D:positions")
-    for k in range(len(agents)):
-        if pos_vals[k] is not None and len(pos_vals[k]) >= 2:
-            sep = min(sep, _min_pairwise(np.asarray(pos_vals[k], dtype=float)[:, :2]))
-            source = "agents"
-    if source is None and tracks:
+    if tracks:
         source = "vehicles"
         sep = _track_separation(tracks, rec)
+    else:
+        pos_vals = agents.values("Points3D:positions")
+        for k in range(len(agents)):
+            if pos_vals[k] is not None and len(pos_vals[k]) >= 2:
+                sep = min(sep, _min_pairwise(np.asarray(pos_vals[k], dtype=float)[:, :2]))
+                source = "agents"
     out["min_separation_m"] = None if not math.isfinite(sep) else round(sep, 6)
     out["min_separation_source"] = source
 

@@ -29,7 +29,8 @@ def _observe(rec: recording.Recorder, fleet, clock, t0: float, stop: threading.E
 
     last_msgs: dict[str, tuple] = {}
     dropped: set[str] = set()
-    while not stop.is_set():
+    while True:
+        done = stop.is_set()  # one last sample after the stop, so the final states are in
         t = clock.now() - t0
         for r in fleet.runners:
             s = r.vehicle.state()
@@ -44,6 +45,8 @@ def _observe(rec: recording.Recorder, fleet, clock, t0: float, stop: threading.E
             if r.step == Step.DROPPED and s.name not in dropped:
                 dropped.add(s.name)
                 rec.log_event(t, f"{s.name} dropped: {r.error}", "WARN", vehicle=s.name, kind="dropped")
+        if done:
+            return
         stop.wait(1.0 / hz)
 
 
@@ -99,8 +102,11 @@ def test_simulated_flight_recording_agrees_with_the_fleet(tmp_path, capsys):
         pose[:3, 3] = [c.position[0], c.position[1], c.relative_alt or cfg.altitude]
         rec.log_image(c.vehicle, cv2.cvtColor(img, cv2.COLOR_BGR2RGB), pose, time=t_end)
         rec.log_event(t_end, f"{c.vehicle} captured image {c.index}", vehicle=c.vehicle, kind="capture")
-    rec.close(announce=False)
     out = result.to_dict()
+    if len(result.active) >= 2:  # the held configuration and its costs, as the fleet reports them
+        held = np.array([result.final[n] for n in result.active])
+        rec.log_step(cycle["k"], held, costs=out["costs"], radius=cfg.radius, time=t_end, labels=result.active)
+    rec.close(announce=False)
 
     # Content, straight from rerun's reader.
     paths = set(RrdReader(rrd).store().schema().entity_paths())
@@ -118,7 +124,10 @@ def test_simulated_flight_recording_agrees_with_the_fleet(tmp_path, capsys):
     assert s["vehicles"] == names
     assert s["captures"] == len(out["captures"]) == len([c for c in result.captures if c.file_url])
     assert s["duration_s"] == pytest.approx(out["duration_s"], abs=1.0)
+    assert s["min_separation_source"] == "vehicles"
     assert s["min_separation_m"] == pytest.approx(out["min_separation"], abs=0.05)
+    for name in ("H_h", "H_g", "upper"):
+        assert s["final_costs"][name] == pytest.approx(out["costs"][name], rel=1e-9)
     for n in names:
         v, st = out["vehicles"][n], s["vehicle_states"][n]
         np.testing.assert_allclose(st["final_position"][:2], v["position"], atol=0.05)

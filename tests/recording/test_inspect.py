@@ -115,7 +115,9 @@ while True:
     assert not s["complete"]
     assert s["steps"] >= 50
     assert s["agents"] == 2
-    assert s["final_costs"]["H_h"] == pytest.approx(1.0 / (s["last_step"] + 1))
+    # The kill can fall between a step's agents and its cost: the last cost is of one of the last steps.
+    k_cost = 1.0 / s["final_costs"]["H_h"] - 1.0
+    assert k_cost == pytest.approx(round(k_cost)) and s["last_step"] - 5 <= round(k_cost) <= s["last_step"]
 
 
 def test_flight_summary_counts_modes_failsafes_drops_and_separation(tmp_path):
