@@ -129,21 +129,22 @@ def _extraction_options(num_threads: int, max_features: int) -> Any:
 
 def count_features(images: list[str | os.PathLike], num_threads: int = 1, max_features: int = 8192
                    ) -> list[int]:
-    """SIFT keypoints in each image (pycolmap's extractor, as used by :func:`reconstruct`).
+    """SIFT keypoints in each image (pycolmap's extractor, with the options :func:`reconstruct` uses).
 
     Unreadable images count 0 features.
     """
-    import cv2
     import pycolmap
 
-    sift = pycolmap.Sift(_extraction_options(num_threads, max_features), device=pycolmap.Device.cpu)
+    extractor = pycolmap.FeatureExtractor.create(_extraction_options(num_threads, max_features),
+                                                 device=pycolmap.Device.cpu)
     counts = []
     for path in images:
-        img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-        if img is None:
+        # read as COLMAP's image reader does (its own grey conversion), so counts match the database's
+        bitmap = pycolmap.Bitmap.read(str(path), False) if Path(path).is_file() else None
+        if bitmap is None or bitmap.is_empty:
             counts.append(0)
             continue
-        keypoints, _ = sift.extract(np.ascontiguousarray(img))
+        keypoints, _ = extractor.extract(bitmap)
         counts.append(int(len(keypoints)))
     return counts
 

@@ -1,0 +1,40 @@
+"""`covphoto compare` end to end: plan, render, reconstruct three image sets, report the paper's table."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from covphoto.cli import main
+
+
+@pytest.mark.slow
+def test_compare_phi1_n9_small_images(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "cmp"
+    rc = main(["compare", "--density", "phi1", "--agents", "9", "--size", "400", "--steps", "600",
+               "--out", str(out), "--json", "--no-rrd"])
+    assert rc == 0
+    res = json.loads(capsys.readouterr().out)
+    configs = res["configs"]
+    assert set(configs) == {"random", "grid", "coverage"}
+    for name, c in configs.items():
+        assert len(c["positions"]) == 9
+        assert c["registered"] + c["discarded"] == 9
+        assert c["points"] >= 0 and c["H_h"] > 0
+        assert len(list(Path(c["image_dir"]).glob("*.png"))) == 9
+        if c["points"]:
+            assert max(m["points"] for m in c["models"]) >= c["points"]
+            assert Path(c["ply"]).is_file()
+    # the planner lowers the photogrammetry cost below both baselines
+    assert configs["coverage"]["H_h"] < configs["grid"]["H_h"] < configs["random"]["H_h"]
+    assert configs["coverage"]["points"] > 0
+    assert json.loads((out / "compare.json").read_text())["configs"]["grid"]["points"] == configs["grid"]["points"]
+
+
+def test_compare_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["compare", "--agents", "1", "--out", str(tmp_path), "--no-rrd"]) == 2
+    assert "--agents" in capsys.readouterr().err
+    assert main(["compare", "--density", "phi9", "--out", str(tmp_path), "--no-rrd"]) == 2
+    assert main(["compare", "--size", "10", "--out", str(tmp_path), "--no-rrd"]) == 2
