@@ -279,13 +279,25 @@ class SimFleet:
             self._faults = {i: Faults(**vars(faults)) if faults else Faults() for i in range(n)}
         else:
             self._faults = {i: Faults(**vars(faults[i])) if i in faults else Faults() for i in range(n)}
-        client_ports = ([offboard_base_port + i for i in range(n)] if offboard_base_port is not None
-                        else free_udp_ports(n, host))
-        self._gcs_port = (None if gcs_port is False else
-                          gcs_port if isinstance(gcs_port, int) and gcs_port is not True else free_udp_ports(1, host)[0])
-        self._client_ports = client_ports
-        self._local_base = local_base_port
-        self._gcs_local_base = gcs_local_base_port
+        # All free ports are drawn in one go, so a vehicle's own port can never be a
+        # port that another vehicle sends to.
+        want_gcs = gcs_port is not False
+        need = ((n if offboard_base_port is None else 0) + (1 if gcs_port is None else 0)
+                + (n if local_base_port is None else 0) + (n if want_gcs and gcs_local_base_port is None else 0))
+        pool = iter(free_udp_ports(need, host)) if need else iter(())
+        self._client_ports = ([offboard_base_port + i for i in range(n)] if offboard_base_port is not None
+                              else [next(pool) for _ in range(n)])
+        if gcs_port is None:
+            self._gcs_port: int | None = next(pool)
+        elif gcs_port is False:
+            self._gcs_port = None
+        else:
+            self._gcs_port = int(gcs_port)
+        self._local_ports = ([local_base_port + i for i in range(n)] if local_base_port is not None
+                             else [next(pool) for _ in range(n)])
+        self._gcs_local_ports = ([] if not want_gcs else
+                                 [gcs_local_base_port + i for i in range(n)] if gcs_local_base_port is not None
+                                 else [next(pool) for _ in range(n)])
         self._sysid_base = sysid_base
         self._slots: list[_Slot] = []
         self.endpoints: list[Endpoint] = []
@@ -310,13 +322,13 @@ class SimFleet:
             sysid = self._sysid_base + i
             socks, links = [], []
             s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind((self.host, self._local_base + i if self._local_base is not None else 0))
+            s.bind((self.host, self._local_ports[i]))
             s.setblocking(False)
             socks.append(s)
             links.append(("onboard", (self.host, self._client_ports[i])))
             if self._gcs_port is not None:
                 g = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                g.bind((self.host, self._gcs_local_base + i if self._gcs_local_base is not None else 0))
+                g.bind((self.host, self._gcs_local_ports[i]))
                 g.setblocking(False)
                 socks.append(g)
                 links.append(("normal", (self.host, self._gcs_port)))
