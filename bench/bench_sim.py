@@ -20,13 +20,14 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import os
 import selectors
 import socket
 import time
 
 from pymavlink.dialects.v20 import common as ml
 
-from sim import SimFleet
+from sim import SimFleet, px4
 
 
 def client_process(listen_ports: list[int], vehicle_ports: list[int], setpoint_hz: float, seconds: float,
@@ -109,11 +110,16 @@ def main() -> None:
         (f"{n} vehicles, full rates + 20 Hz setpoints", measure(n, s, setpoint_hz=20.0)),
     ]
     one, off = rows[0][1], rows[1][1]
-    print(f"sim fleet CPU, {s:.0f} s per row; CPU = process CPU seconds per wall second (1.0 = one core)")
-    print(f"{'configuration':<44} {'msgs/s out':>10} {'setpts/s in':>11} {'CPU':>6} {'us/msg':>7} "
+    # nominal: both links' PX4 stream tables plus the camera component's 1 Hz heartbeat on each
+    per_vehicle = sum(sum(t.values()) + 1.0 for t in px4.STREAM_RATES.values())
+    print(f"sim fleet CPU, {s:.0f} s per row; CPU = process CPU seconds per wall second (1.0 = one core); "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    print(f"{'configuration':<44} {'msgs/s out':>10} {'nominal':>8} {'setpts/s in':>11} {'CPU':>6} {'us/msg':>7} "
           f"{'vs off':>7} {'vs 1x' + str(n):>7}")
     for name, r in rows:
-        print(f"{name:<44} {r['msgs']:>10.0f} {r['setpoints']:>11.0f} {r['cpu']:>6.3f} {r['us_per_msg']:>7.1f} "
+        nominal = per_vehicle * r["n"] if r["msgs"] > 0 else 0.0
+        us = f"{r['us_per_msg']:>7.1f}" if r["msgs"] > 0 else f"{'-':>7}"
+        print(f"{name:<44} {r['msgs']:>10.0f} {nominal:>8.0f} {r['setpoints']:>11.0f} {r['cpu']:>6.3f} {us} "
               f"{r['cpu'] / off['cpu']:>7.2f} {r['cpu'] / (one['cpu'] * n):>7.2f}")
     full = rows[3][1]
     print(f"\n{n} vehicles at PX4 onboard + normal stream rates with setpoints in: {full['cpu']:.2f} cores "
