@@ -458,6 +458,9 @@ class Vehicle:
         elif mid == _ML.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
             if self._for_me(m.target_system):
                 self._setpoint(m, now)
+        elif mid == _ML.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT:
+            if self._for_me(m.target_system):
+                self._setpoint_global(m, now)
         elif mid == _ML.MAVLINK_MSG_ID_PARAM_REQUEST_LIST:
             if self._for_me(m.target_system) and m.target_component in (0, AUTOPILOT_COMPONENT):
                 for i in range(len(self._param_names)):
@@ -515,6 +518,21 @@ class Vehicle:
         if now - self._sp_last > 0.5:  # a gap longer than 2 Hz allows restarts the stream
             self._sp_stream_start = now
         self._sp_last = now
+
+    def _setpoint_global(self, m: Any, now: float) -> None:
+        """SET_POSITION_TARGET_GLOBAL_INT: lat/lon (degE7) and altitude to local NED, same type_mask."""
+        frame = m.coordinate_frame
+        if frame not in (_ML.MAV_FRAME_GLOBAL_INT, _ML.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+            self.stats["rx_setpoints_rejected"] += 1
+            return
+        north = math.radians(m.lat_int * 1e-7 - self.home_lat) * EARTH_RADIUS
+        east = math.radians(m.lon_int * 1e-7 - self.home_lon) * EARTH_RADIUS * self._cos_lat0
+        alt = m.alt - self.home_alt if frame == _ML.MAV_FRAME_GLOBAL_INT else m.alt
+        local = mavlink.MAVLink_set_position_target_local_ned_message(
+            m.time_boot_ms, m.target_system, m.target_component, _ML.MAV_FRAME_LOCAL_NED, m.type_mask,
+            north - self.start_north, east - self.start_east, -alt, m.vx, m.vy, m.vz, m.afx, m.afy, m.afz, m.yaw,
+            m.yaw_rate)
+        self._setpoint(local, now)
 
     def offboard_available(self, now: float) -> bool:
         """True when setpoints have streamed at > 2 Hz for ``offboard_warmup`` seconds."""

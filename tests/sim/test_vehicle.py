@@ -336,3 +336,19 @@ def test_commands_for_other_systems_are_counted_and_ignored():
     assert not b.v.armed and b.v.stats["rx_other_system"] == 1 and not b.take("COMMAND_ACK")
     b.send(b.tx.command_long_encode(1, 1, ml.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
     assert b.v.armed
+
+
+def test_global_int_setpoints_fly_to_a_geodetic_point():
+    b = Bench(start=(10.0, 20.0))
+    fly_to_offboard(b)
+    # region-frame target (16, 17) at 5 m above home: local NED (-3, 6, -5) from the start
+    lat = HOME[0] + math.degrees(17.0 / 6378137.0)
+    lon = HOME[1] + math.degrees(16.0 / (6378137.0 * math.cos(math.radians(HOME[0]))))
+
+    def sp():
+        return ml.MAVLink_set_position_target_global_int_message(
+            0, 1, 1, ml.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0x0DF8, int(round(lat * 1e7)), int(round(lon * 1e7)),
+            5.0, 0, 0, 0, 0, 0, 0, 0, 0)
+    b.run(12.0, sp)
+    assert (b.v.east, b.v.north, b.v.alt) == pytest.approx((16.0, 17.0, 5.0), abs=0.05)
+    assert (b.v.n, b.v.e) == pytest.approx((-3.0, 6.0), abs=0.05)
