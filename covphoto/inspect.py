@@ -331,7 +331,7 @@ def summarize(rec: Recording) -> dict[str, Any]:
     # Vehicles.
     vehicle_ids = sorted(
         {p.split("/")[3] for p in rec.entities if p.startswith("/world/vehicles/")}
-        | {p.split("/")[2] for p in rec.entities if p.startswith("/vehicles/") and p.count("/") >= 3},
+        | {p.split("/")[3] for p in rec.entities if p.startswith("/vehicles/") and p.count("/") >= 3},
         key=lambda v: (len(v), v),
     )
     out["vehicles"] = vehicle_ids
@@ -341,22 +341,27 @@ def summarize(rec: Recording) -> dict[str, Any]:
     for vid in vehicle_ids:
         pos = rec.entity(f"/world/vehicles/{vid}")
         vals = pos.values("Points3D:positions")
+        alt = rec.entity(f"/vehicles/altitude/{vid}")
+        alt_at = {float(t): float(v[0]) for t, v in zip(alt.time, alt.values("Scalars:scalars")) if v is not None}
         for k in range(len(pos)):
             if vals[k] is not None and not np.isnan(pos.time[k]) and len(vals[k]):
-                tracks.append((float(pos.time[k]), vid, np.asarray(vals[k][0], dtype=float)))
-        modes = rec.entity(f"/vehicles/{vid}/mode")
+                t = float(pos.time[k])
+                x, y = (float(c) for c in vals[k][0][:2])
+                tracks.append((t, vid, np.array([x, y, alt_at.get(t, 0.0)])))
+        modes = rec.entity(f"/vehicles/mode/{vid}")
         texts = modes.values("TextLog:text")
         seq = sorted((modes.time[k], texts[k][0]) for k in range(len(modes)) if texts[k])
         for (t0, m0), (t1, m1) in zip(seq, seq[1:]):
             if m1 != m0:
                 mode_changes.append({"vehicle": vid, "time": round(float(t1), 6), "from": m0, "to": m1})
-        last_pos = _last(pos, "Points3D:positions")
+        mine = [tr for tr in tracks if tr[1] == vid]
+        last_pos = max(mine, key=lambda tr: tr[0])[2] if mine else None
         vehicles[vid] = {
-            "final_position": None if last_pos is None else np.asarray(last_pos[0], dtype=float).round(6).tolist(),
+            "final_position": None if last_pos is None else last_pos.round(6).tolist(),
             "mode": seq[-1][1] if seq else None,
-            "armed": bool(_scalar(_last(rec.entity(f"/vehicles/{vid}/armed"), "Scalars:scalars")) or 0.0),
-            "link_ok": bool(_scalar(_last(rec.entity(f"/vehicles/{vid}/link"), "Scalars:scalars")) or 0.0),
-            "max_speed": _max_scalar(rec.entity(f"/vehicles/{vid}/speed")),
+            "armed": bool(_scalar(_last(rec.entity(f"/vehicles/armed/{vid}"), "Scalars:scalars")) or 0.0),
+            "link_ok": bool(_scalar(_last(rec.entity(f"/vehicles/link/{vid}"), "Scalars:scalars")) or 0.0),
+            "max_speed": _max_scalar(rec.entity(f"/vehicles/speed/{vid}")),
         }
     out["vehicle_states"] = vehicles
     out["mode_changes"] = sorted(mode_changes, key=lambda m: (m["time"], m["vehicle"]))

@@ -31,12 +31,15 @@ Entity tree (region frame: east-north-up metres, z up)::
     /world/cells                         LineStrips3D: second-order cells, colour per pair
     /world/trajectories                  LineStrips3D: one segment per agent and step
                                          (the blueprint shows its whole history)
-    /world/vehicles/<id>                 Points3D: vehicle position with altitude  [time]
-    /world/cameras/<name>                Transform3D + Pinhole: camera pose at capture
+    /world/vehicles/<id>                 Points3D: vehicle position on the map (ground plane)  [time]
+    /world/cameras/<name>                Transform3D + Pinhole: camera pose at capture (true 3D;
+                                         shown in the "Cameras in 3D" view, not on the map)
     /world/cameras/<name>/image          Image (JPEG-compressed)
     /costs/H_h, /costs/H_g, /costs/upper Scalars (upper = H_g / beta^2)
-    /vehicles/<id>/speed|armed|link      Scalars                       [time]
-    /vehicles/<id>/mode                  TextLog, one row per mode change
+    /world/trails/<id>                   LineStrips3D: the vehicle's path, one piece per flush
+                                         (the blueprint shows its whole history)
+    /vehicles/altitude|speed|armed|link/<id>  Scalars (m, m/s, 0/1, 0/1)  [time]
+    /vehicles/mode/<id>                  TextLog, one row per mode change
     /events[/<kind>[/<vehicle>]]         TextLog: fleet events, STATUSTEXT; kinds such as
                                          "failsafe", "dropped", "capture", "statustext"
     /reconstruction/<name>/points        Points3D: reconstructed cloud (static)
@@ -265,6 +268,7 @@ def blueprint(
     cameras: Sequence[str] = (),
     reconstructions: Sequence[str] = (),
     has_vehicles: bool = True,
+    vehicles: Sequence[str] = (),
     has_events: bool = True,
     has_table: bool = False,
     timeline: str = "step",
@@ -281,6 +285,8 @@ def blueprint(
         Names under ``/reconstruction`` that exist (a 3D view is added if any).
     has_vehicles
         Whether to show the per-vehicle plots.
+    vehicles
+        Vehicle ids, whose trails the map shows whole.
     has_events
         Whether to show the event log (else the ``/run`` command line).
     has_table
@@ -302,15 +308,17 @@ def blueprint(
     if region_bounds is not None:
         xmin, ymin, xmax, ymax = (float(v) for v in region_bounds)
         cx, cy, span = (xmin + xmax) / 2, (ymin + ymax) / 2, max(xmax - xmin, ymax - ymin)
-        eye = rrb.EyeControls3D(
-            position=[cx, cy - 0.2 * span, 1.35 * span], look_target=[cx, cy, 0.0], eye_up=[0.0, 0.0, 1.0]
-        )
+        # Straight down, north up, the region filling the view: a map.
+        eye = rrb.EyeControls3D(position=[cx, cy, 1.3 * span], look_target=[cx, cy, 0.0], eye_up=[0.0, 1.0, 0.0])
     map_view = rrb.Spatial3DView(
         origin="/world",
-        contents=["+ /world/**", "- /world/cameras/**/image"],
+        contents=["+ /world/**", "- /world/cameras/**"],
         name="Map",
         eye_controls=eye,
-        overrides={"/world/trajectories": rrb.VisibleTimeRanges(forever)},
+        overrides={
+            path: rrb.VisibleTimeRanges(forever)
+            for path in ["/world/trajectories", *[f"/world/trails/{v}" for v in vehicles]]
+        },
     )
     right: list[Any] = [
         rrb.TimeSeriesView(origin="/costs", contents=["/costs/H_h", "/costs/H_g"], name="Costs H_h, H_g"),
@@ -319,10 +327,9 @@ def blueprint(
     if has_vehicles:
         right.append(
             rrb.Tabs(
-                rrb.TimeSeriesView(origin="/vehicles", contents="/vehicles/*/speed", name="Vehicle speed m/s"),
-                rrb.TimeSeriesView(
-                    origin="/vehicles", contents=["/vehicles/*/armed", "/vehicles/*/link"], name="Armed / link ok"
-                ),
+                rrb.TimeSeriesView(origin="/vehicles/speed", name="Vehicle speed m/s"),
+                rrb.TimeSeriesView(origin="/vehicles", contents=["/vehicles/armed/**", "/vehicles/link/**"],
+                                   name="Armed / link ok"),
             )
         )
     if has_events:
@@ -335,6 +342,14 @@ def blueprint(
             rrb.Grid(
                 *[rrb.Spatial2DView(origin=f"/world/cameras/{c}", name=c) for c in list(cameras)[:6]],
                 name="Camera images",
+            )
+        )
+    if cameras:
+        tabs.append(
+            rrb.Spatial3DView(
+                origin="/world",
+                contents=["+ /world/region", "+ /world/density", "+ /world/cameras/**"],
+                name="Cameras in 3D",
             )
         )
     if reconstructions:
@@ -428,6 +443,8 @@ class _VehicleBuffer:
     mode: str | None = None
     armed: bool | None = None
     link_ok: bool | None = None
+    colour: np.ndarray | None = None
+    tail: np.ndarray | None = None  # last point of the trail logged so far
 
 
 class Recorder:
@@ -760,7 +777,7 @@ class Recorder:
         mode = str(mode)
         if mode != buf.mode:
             self._set_time(None, t)
-            self.stream.log(f"/vehicles/{vid}/mode", self._rr.TextLog(mode, level="INFO"))
+            self.stream.log(f"/vehicles/mode/{vid}", self._rr.TextLog(mode, level="INFO"))
             buf.mode = mode
         if buf.armed is not None and bool(armed) != buf.armed:
             self.log_event(t, f"vehicle {vid} {'armed' if armed else 'disarmed'}", "INFO", vehicle=vid, kind="arming")
@@ -776,6 +793,7 @@ class Recorder:
     def _first_sight(self, vid: str) -> None:
         rr = self._rr
         k = len(self._vehicles) - 1
+        self._vehicles[vid].colour = _colour(k)
         self._has_vehicles = True
         self.stream.log(
             f"/world/vehicles/{vid}",
@@ -790,11 +808,19 @@ class Recorder:
         rows = np.asarray(buf.rows, dtype=np.float64)
         buf.rows.clear()
         index = [rr.TimeColumn("time", duration=rows[:, 0])]
-        s.send_columns(
-            f"/world/vehicles/{vid}", indexes=index, columns=rr.Points3D.columns(positions=rows[:, 1:4].astype(np.float32))
-        )
-        for col, name in ((4, "speed"), (5, "armed"), (6, "link")):
-            s.send_columns(f"/vehicles/{vid}/{name}", indexes=index, columns=rr.Scalars.columns(scalars=rows[:, col]))
+        # The map is the ground plane (seen from above): positions at z = 0, altitude as its own scalar.
+        ground = np.column_stack([rows[:, 1:3], np.full(len(rows), _MAP_Z)]).astype(np.float32)
+        s.send_columns(f"/world/vehicles/{vid}", indexes=index, columns=rr.Points3D.columns(positions=ground))
+        for col, name in ((3, "altitude"), (4, "speed"), (5, "armed"), (6, "link")):
+            s.send_columns(f"/vehicles/{name}/{vid}", indexes=index, columns=rr.Scalars.columns(scalars=rows[:, col]))
+        # The path flown since the last flush, joined to the previous piece.
+        path = ground
+        if buf.tail is not None:
+            path = np.vstack([buf.tail, path])
+        buf.tail = path[-1:]
+        s.set_time("time", duration=float(rows[-1, 0]))
+        s.disable_timeline("step")
+        s.log(f"/world/trails/{vid}", rr.LineStrips3D([path], colors=[buf.colour], radii=[0.004]))
 
     @_deferred
     def log_event(
@@ -957,6 +983,7 @@ class Recorder:
                 cameras=self._cameras,
                 reconstructions=self._clouds,
                 has_vehicles=self._has_vehicles,
+                vehicles=list(self._vehicles),
                 has_events=self._has_events,
                 has_table=self._table,
                 timeline="time" if self._has_vehicles else "step",

@@ -112,8 +112,8 @@ def test_simulated_flight_recording_agrees_with_the_fleet(tmp_path, capsys):
     paths = set(RrdReader(rrd).store().schema().entity_paths())
     names = sorted(out["vehicles"])
     for n in names:
-        assert {f"/world/vehicles/{n}", f"/vehicles/{n}/speed", f"/vehicles/{n}/mode", f"/vehicles/{n}/armed",
-                f"/vehicles/{n}/link"} <= paths
+        assert {f"/world/vehicles/{n}", f"/vehicles/speed/{n}", f"/vehicles/mode/{n}", f"/vehicles/armed/{n}",
+                f"/vehicles/link/{n}"} <= paths
     assert {"/world/agents", "/costs/H_h", "/world/region", "/world/density"} <= paths
     assert any(p.startswith("/events/statustext/") for p in paths)
 

@@ -141,9 +141,9 @@ def test_vehicle_states_are_buffered_then_sent_as_columns(tmp_path):
         t = [x.total_seconds() for x in _column([c for c in ch if not c.is_static], "time")]
         assert len(t) == len(times)
         np.testing.assert_allclose(sorted(t), times, atol=1e-9)
-        speed = _chunks(path, f"/vehicles/{v}/speed")
+        speed = _chunks(path, f"/vehicles/speed/{v}")
         np.testing.assert_allclose([x[0] for x in _column(speed, "Scalars:scalars")], 0.2 * v)
-        modes = _column(_chunks(path, f"/vehicles/{v}/mode"), "TextLog:text")
+        modes = _column(_chunks(path, f"/vehicles/mode/{v}"), "TextLog:text")
         assert modes == [["AUTO.LOITER"], ["OFFBOARD"]]  # logged once per change, not per call
     labels = _chunks(path, "/world/vehicles/2")
     assert any(c.is_static for c in labels)
