@@ -17,6 +17,31 @@ R = 6378137 m, accurate to centimetres over a few kilometres.
 
 Components: the autopilot is component 1, its camera component 100
 (MAV_COMP_ID_CAMERA) with the same system id.
+
+PX4 behaviour reproduced (COMMAND_ACK results in brackets):
+
+- arm [ACCEPTED | TEMPORARILY_REJECTED without a valid position, on a critical
+  battery, or in OFFBOARD without a stream], disarm in the air only forced
+  (param2 21196); auto-disarm after COM_DISARM_LAND on the ground after a
+  flight, COM_DISARM_PRFLT if it never took off;
+- NAV_TAKEOFF (param7 AMSL, NaN = MIS_TAKEOFF_ALT, never below it) -> AUTO.TAKEOFF
+  then AUTO.LOITER; NAV_LAND; NAV_RETURN_TO_LAUNCH (climb to RTL_RETURN_ALT, fly
+  home, land); DO_SET_MODE with the custom flag to POSCTL, OFFBOARD, AUTO.TAKEOFF,
+  AUTO.LOITER, AUTO.LAND, AUTO.RTL [other modes UNSUPPORTED]; OFFBOARD is DENIED
+  unless setpoints have streamed at > 2 Hz for ``offboard_warmup`` s;
+- SET_MESSAGE_INTERVAL / GET_MESSAGE_INTERVAL / REQUEST_MESSAGE per link [DENIED
+  for messages it cannot send], DO_CHANGE_SPEED, GET_HOME_POSITION,
+  REQUEST_AUTOPILOT_CAPABILITIES; any other command [UNSUPPORTED]; commands for
+  another system id are counted and not answered (as PX4);
+- camera (component 100): IMAGE_START_CAPTURE (interval, count, sequence number
+  for single shots), IMAGE_STOP_CAPTURE, camera information requests;
+- setpoints: SET_POSITION_TARGET_LOCAL_NED (LOCAL_NED, LOCAL_OFFSET_NED, BODY_NED,
+  BODY_OFFSET_NED) and SET_POSITION_TARGET_GLOBAL_INT, per-axis type_mask
+  (position, velocity as feed-forward or alone, acceleration, yaw or yaw rate);
+  after COM_OF_LOSS_T without setpoints OFFBOARD falls back per COM_OBL_RC_ACT
+  (3 return, 4 land, otherwise hold: there is no RC) with a STATUSTEXT;
+- battery: warnings at BAT_LOW_THR, COM_LOW_BAT_ACT at BAT_CRIT_THR / BAT_EMERGEN_THR;
+- the parameter protocol (PARAM_REQUEST_LIST / _READ / PARAM_SET, INT32 bytewise).
 """
 
 from __future__ import annotations
@@ -589,7 +614,7 @@ class Vehicle:
         if cmd == ML.MAV_CMD_SET_MESSAGE_INTERVAL:
             mid, iv = _ival(p[0]), (p[1] if math.isfinite(p[1]) else 0.0)
             lk = self.links[link]
-            if mid not in self._builders():
+            if mid not in _BUILDERS:
                 return ML.MAV_RESULT_DENIED
             if iv < 0:
                 lk.intervals.pop(mid, None)
@@ -606,7 +631,7 @@ class Vehicle:
         if cmd == ML.MAV_CMD_GET_MESSAGE_INTERVAL:
             mid = _ival(p[0])
             iv = self.links[link].intervals.get(mid)
-            us = -1 if mid not in self._builders() else (0 if iv is None else int(round(iv * 1e6)))
+            us = -1 if mid not in _BUILDERS else (0 if iv is None else int(round(iv * 1e6)))
             self._emit(link, self.links[link].mav.message_interval_encode(mid, us))
             return ML.MAV_RESULT_ACCEPTED
         if cmd == ML.MAV_CMD_REQUEST_MESSAGE:
@@ -785,9 +810,6 @@ class Vehicle:
             return self.n, self.e, self.d
         g = self._rng.gauss
         return self.n + g(0.0, sd), self.e + g(0.0, sd), self.d + g(0.0, sd)
-
-    def _builders(self) -> dict[int, Callable[[Link, float], Any]]:
-        return _BUILDERS
 
     def _heartbeat(self, lk: Link, now: float) -> Any:
         ML = _ML
