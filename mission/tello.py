@@ -733,6 +733,22 @@ def make_tello_fleet(
     return TelloFleet(link, pose, out)
 
 
+def set_station_mode(ssid: str, password: str, address: tuple[str, int] = ("192.168.10.1", 8889),
+                     timeout: float = 3.0, bind: str = "0.0.0.0") -> str:
+    """Put one Tello EDU in station mode: ``command`` then ``ap SSID PASS`` (it reboots onto that network).
+
+    Run it once per drone while joined to the drone's own Wi-Fi (it is then at
+    192.168.10.1); afterwards it takes the address the router gives it (reserve
+    one per drone in the router's DHCP table).  Returns the drone's reply.
+    """
+    if not ssid or any(c.isspace() for c in ssid + password):
+        raise ValueError("the SDK's 'ap' takes an SSID and a password without spaces")
+    with TelloLink(bind, 0, 0, None) as link:
+        ch = link.add("tello", address)
+        ch.send("command", timeout=timeout)
+        return ch.send(f"ap {ssid} {password}", timeout=timeout, retries=0)
+
+
 def open_tello_vehicles(cfg: Any, clock: Clock, *, stream_rate_hz: float | None = None,
                         capture_dir: str | os.PathLike | None = None) -> tuple[list[Vehicle], Any]:
     """The hook for ``mission.backends.open_vehicles`` when ``cfg.backend == "tello"``.
@@ -748,4 +764,4 @@ def open_tello_vehicles(cfg: Any, clock: Clock, *, stream_rate_hz: float | None 
     return list(fleet.vehicles), fleet.close
 
 
-__all__ = ["open_tello_vehicles", "TelloVehicle", "TelloFleet", "make_tello_fleet", "rc_from_velocity", "parse_address", "TelloError"]
+__all__ = ["open_tello_vehicles", "set_station_mode", "TelloVehicle", "TelloFleet", "make_tello_fleet", "rc_from_velocity", "parse_address", "TelloError"]

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import sim.tello as simtello
-from mission.tello import TelloVehicle, parse_address, rc_from_velocity
+from mission.tello import TelloVehicle, parse_address, rc_from_velocity, set_station_mode
 from mission.tello_link import TelloLink, TelloRefused, TelloTimeout, classify_reply, parse_state
 from mission.tello_pose import MissionPadPose, MocapMavlinkPose, MocapUdpJsonPose, PadLocation, pose_from_pad
 from mission.vehicle import CommandDenied, Phase
@@ -325,3 +325,11 @@ def test_capture_saves_the_video_frame_at_its_pose(tmp_path) -> None:
         v.close()
         emu.stop()
         link.close()
+
+
+def test_set_station_mode(rig) -> None:
+    emu, drones, link, _ = rig
+    assert set_station_mode("lab-net", "s3cret", emu.addresses[0], bind="127.0.0.1") == "ok"
+    assert drones[0].commands[-2:] == ["command", "ap lab-net s3cret"]
+    with pytest.raises(ValueError):
+        set_station_mode("my net", "x", emu.addresses[0], bind="127.0.0.1")
