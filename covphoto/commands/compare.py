@@ -151,8 +151,11 @@ def run(args: argparse.Namespace) -> int:
     # the footprint's inscribed circle is the FOV disc of radius r at the flight altitude
     camera = Camera(width=args.size, height=args.size, altitude=args.altitude, radius=args.radius)
     t0 = time.perf_counter()
+    flown: dict[str, Any] = {}
     if args.fly:
-        dirs = _fly_sets(world, camera, configs, out, args.altitude, progress)
+        dirs, flown = _fly_sets(world, camera, configs, out, args.altitude, progress, phi, args.radius, args.seed)
+        planned = configs
+        configs = {k: flown[k]["positions"] if len(flown[k]["positions"]) else planned[k] for k in planned}
     else:
         dirs = _render_sets(world, camera, configs, out, args.altitude, progress)
     t_capture = time.perf_counter() - t0
@@ -178,6 +181,9 @@ def run(args: argparse.Namespace) -> int:
             "image_dir": str(dirs[name]),
             "ply": r.ply,
         }
+        if name in flown:
+            results[name]["flight"] = {k: v for k, v in flown[name].items() if k != "positions"}
+            results[name]["planned_positions"] = np.asarray(planned[name]).round(6).tolist()
         if rec is not None and r.points:
             xyz, rgb, centres = load_points(out / "colmap" / name)
             rec.log_point_cloud(xyz, rgb, centres, name=name)
@@ -208,7 +214,95 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+class _GoTo:
+    """Nominal velocities that fly each vehicle to its own fixed target (grid and random sets).
+
+    Vehicles are matched to targets once, by least total distance (Hungarian
+    assignment), from where they are when the controller is first called; the
+    fleet's safety filter still applies on top.
+    """
+
+    def __init__(self, targets: np.ndarray, gain: float, max_speed: float):
+        self.targets = np.asarray(targets, float)
+        self.gain, self.max_speed = gain, max_speed
+        self.order: np.ndarray | None = None
+
+    def __call__(self, P: np.ndarray) -> np.ndarray:
+        from scipy.optimize import linear_sum_assignment
+
+        P = np.asarray(P, float)
+        if self.order is None or len(self.order) != len(P):
+            cost = np.linalg.norm(P[:, None] - self.targets[None], axis=2)
+            rows, cols = linear_sum_assignment(cost)
+            self.order = cols[np.argsort(rows)]
+        U = self.gain * (self.targets[self.order] - P)
+        speed = np.linalg.norm(U, axis=1, keepdims=True)
+        return U * np.minimum(1.0, self.max_speed / np.maximum(speed, 1e-12))
+
+
 def _fly_sets(world: Any, camera: Any, configs: dict[str, np.ndarray], out: Path, altitude: float,
-              progress: _Progress) -> dict[str, Path]:
-    """Capture each configuration through the simulated MAVLink fleet (issues 3 and 4)."""
-    raise InputError("--fly: capture through the simulated fleet is not wired in yet; run without --fly")
+              progress: _Progress, phi: Any, radius: float, seed: int) -> tuple[dict[str, Path], dict[str, Any]]:
+    """Capture each configuration through the simulated MAVLink fleet.
+
+    For each set, simulated PX4 vehicles (``sim.SimFleet``, the world's camera
+    as their camera component) start on the ground at the same seeded positions,
+    and the mission's fleet loop (``mission.fleet.Fleet``, pymavlink links, PX4
+    offboard velocity control, safety filter) flies them: with its coverage
+    controller for the coverage set, to fixed targets for the grid and random
+    sets; at convergence every camera is triggered (IMAGE_START_CAPTURE) and the
+    CAMERA_IMAGE_CAPTURED images are collected.  The captured positions (which
+    the minimum-separation filter may move from the plan) are what is reported.
+    """
+    import shutil
+    import tempfile
+    from urllib.parse import unquote, urlparse
+
+    import sim
+    from mission.backends import open_vehicles
+    from mission.clock import MonotonicClock
+    from mission.config import VehicleConfig, build_coverage, default_mission
+    from mission.fleet import Fleet
+    from mission.fly import sim_layout
+    from mission.vehicle import GeoPoint
+    from sim.camera import make_renderer
+
+    renderer = make_renderer(world, camera)
+    n = len(next(iter(configs.values())))
+    base = default_mission().with_overrides(density=phi.to_dict(), radius=radius, altitude=altitude, gain=2.0,
+                                            max_speed=1.0, converge_timeout_s=120.0)
+    start = sim_layout(base, n, seed)
+    dirs: dict[str, Path] = {}
+    flown: dict[str, Any] = {}
+    for name, targets in configs.items():
+        d = out / name
+        if d.exists():
+            shutil.rmtree(d)
+        d.mkdir(parents=True)
+        with tempfile.TemporaryDirectory(prefix="covphoto-fly-") as tmp, \
+                sim.SimFleet(n, layout=start, gcs_port=False, image_dir=tmp, renderer=renderer) as fleet:
+            vcs = tuple(VehicleConfig(f"udpin://{e.host}:{e.client_port}", e.sysid) for e in fleet.endpoints)
+            cfg = base.with_overrides(vehicles=vcs, origin=GeoPoint(*fleet.home))
+            clock = MonotonicClock()
+            vehicles, close = open_vehicles(cfg, clock)
+            try:
+                controller = None if name == "coverage" else _GoTo(targets, cfg.gain, cfg.max_speed)
+                result = Fleet(vehicles, cfg, build_coverage(cfg), clock=clock, controller=controller).run()
+            finally:
+                close()
+            rows = ["image,east,north,alt"]
+            positions = []
+            for k, rec in enumerate(c for c in result.captures if c.ok and c.file_url):
+                src = Path(unquote(urlparse(rec.file_url).path))
+                dst = d / f"{name}_{k:03d}.png"
+                shutil.copyfile(src, dst)
+                pos = rec.position if rec.position is not None else (float("nan"), float("nan"))
+                positions.append([float(pos[0]), float(pos[1])])
+                rows.append(f"{dst.name},{pos[0]:.6f},{pos[1]:.6f},{rec.relative_alt or altitude:.6f}")
+            (d / "positions.csv").write_text("\n".join(rows) + "\n")
+        dirs[name] = d
+        flown[name] = {"positions": np.array(positions).reshape(-1, 2), "converged": result.converged,
+                       "reason": result.reason, "min_separation": result.min_separation,
+                       "captures": len(positions)}
+        progress.step(n, f"flew {name}")
+        log.info("flew %s: %d captures, %s", name, len(positions), result.reason)
+    return dirs, flown
