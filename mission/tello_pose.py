@@ -7,7 +7,8 @@ from one of:
   (``mid``, ``x y z`` in cm relative to the pad in view, ``mpry`` yaw), mapped
   into the region frame through a surveyed pad layout.  Pad ids repeat (there
   are only eight): with several pads of one id the one that puts the drone
-  nearest its last known position wins.
+  nearest its last known position wins.  Between pads the last fix is carried
+  forward with the state's velocities for a short time (dead reckoning).
 - :class:`MocapUdpJsonPose` - a motion-capture feed as plain UDP JSON, one
   object per datagram: ``{"name": "tello1", "x": .., "y": .., "z": .., "yaw": ..}``
   (region frame: x east, y north, z up, metres; yaw radians counter-clockwise
@@ -98,17 +99,36 @@ class MissionPadPose(PoseSource):
         Where each drone sits before take-off, to pick among pads of one id.
     """
 
-    def __init__(self, pads: Sequence[PadLocation], start: Mapping[str, tuple[float, float]] | None = None) -> None:
+    def __init__(self, pads: Sequence[PadLocation], start: Mapping[str, tuple[float, float]] | None = None,
+                 dead_reckon_s: float = 1.5) -> None:
         if not pads:
             raise ValueError("a mission-pad pose source needs at least one pad")
         self.pads = list(pads)
+        self.dead_reckon_s = dead_reckon_s
         self._last: dict[str, Pose] = {}
+        self._seen: dict[str, tuple[float, float]] = {}  # name -> (time of last pad fix, power-on heading)
         self._hint = dict(start or {})
         self._lock = threading.Lock()
         self.unknown_pad = 0
+        self.dead_reckoned = 0
+
+    def _dead_reckon(self, name: str, state: TelloState) -> None:
+        """Between pads: carry the last fix forward with the state's velocity, for ``dead_reckon_s``."""
+        with self._lock:
+            last, seen = self._last.get(name), self._seen.get(name)
+            if last is None or seen is None or state.received - seen[0] > self.dead_reckon_s:
+                return
+            boot = seen[1]
+            dt = max(0.0, state.received - last.time)
+            c, s = math.cos(boot), math.sin(boot)
+            vx, vy = state.vgx / 10.0, state.vgy / 10.0  # dm/s along power-on forward / right
+            self._last[name] = Pose(last.east + (vx * c + vy * s) * dt, last.north + (vx * s - vy * c) * dt,
+                                    state.h / 100.0, boot - math.radians(state.yaw), state.received)
+            self.dead_reckoned += 1
 
     def feed_state(self, name: str, state: TelloState) -> None:
         if not state.pad_detected:
+            self._dead_reckon(name, state)
             return
         candidates = [pose_from_pad(p, state) for p in self.pads if p.id == state.mid]
         if not candidates:
@@ -120,6 +140,7 @@ class MissionPadPose(PoseSource):
             if ref_xy is not None and len(candidates) > 1:
                 candidates.sort(key=lambda p: math.hypot(p.east - ref_xy[0], p.north - ref_xy[1]))
             self._last[name] = candidates[0]
+            self._seen[name] = (state.received, candidates[0].heading + math.radians(state.yaw))
 
     def pose(self, name: str) -> Pose | None:
         with self._lock:

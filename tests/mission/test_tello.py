@@ -333,3 +333,36 @@ def test_set_station_mode(rig) -> None:
     assert drones[0].commands[-2:] == ["command", "ap lab-net s3cret"]
     with pytest.raises(ValueError):
         set_station_mode("my net", "x", emu.addresses[0], bind="127.0.0.1")
+
+
+def test_pads_dead_reckoning_bridges_a_short_gap() -> None:
+    pad = Pad(1, 0.5, 0.5, 0.0)
+    d = EmulatedTello(east=0.5, north=0.5, heading=math.radians(60), pads=[pad], pad_range=0.2)
+    d.handle("command", 0.0)
+    d.handle("mon", 0.0)
+    d.handle("takeoff", 0.0)
+    t = 0.0
+    src = MissionPadPose([PadLocation(1, 0.5, 0.5)], dead_reckon_s=1.5)
+    next_state = 0.0
+    d.handle("rc 0 0 0 0", t)
+    while t < 4.0:  # climb, then hover over the pad
+        t += 0.02
+        d.step(0.02, t)
+        if t >= next_state:
+            next_state += 0.1
+            src.feed_state("a", parse_state(d.state_line(), received=t))
+    d.handle("rc 40 0 0 0", t)  # fly out of the pad's range at 0.4 m/s to the right
+    errors, fresh = [], []
+    while t < 6.5:
+        t += 0.02
+        d.step(0.02, t)
+        if t >= next_state:
+            next_state += 0.1
+            src.feed_state("a", parse_state(d.state_line(), received=t))
+            p = src.pose("a")
+            fresh.append(t - p.time < 0.05)
+            if fresh[-1]:
+                errors.append(math.hypot(p.east - d.pos[0], p.north - d.pos[1]))
+    assert src.dead_reckoned > 0
+    assert max(errors) < 0.05  # dm/s velocities over 1.5 s
+    assert not fresh[-1]  # beyond dead_reckon_s the pose goes stale: no position rather than a guess
