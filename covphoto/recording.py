@@ -254,7 +254,10 @@ def open(  # noqa: A001  # module-level verb, as in ``recording.open(args, ...)`
             serve_url = server.uri
             rr.serve_web_viewer(open_browser=not get("headless"), connect_to=serve_url)
     rec = Recorder(stream, command=command, path=path, serve=bool(get("serve")))
-    rec._log_run(list(sys.argv if argv is None else argv))
+    argv = list(sys.argv if argv is None else argv)
+    if argv:
+        argv[0] = Path(argv[0]).name  # the program, not where it is installed
+    rec._log_run(argv)
     return rec
 
 
