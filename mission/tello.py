@@ -671,6 +671,52 @@ def parse_address(connect: str) -> tuple[str, int]:
     return host, int(port)
 
 
+TELLO_OPTIONS = {
+    "pose": str, "pads": list, "mocap": str, "mocap_systems": dict, "bind": str, "command_port": int,
+    "state_port": int, "video_port": int, "top_speed": float, "heading_deg": float, "camera": bool,
+    "keepalive_s": float, "capture_dir": str,
+}
+
+
+def validate_tello_options(options: Mapping[str, Any]) -> dict[str, Any]:
+    """Check a mission file's ``[tello]`` table; the error names the bad field (``tello.FIELD``).
+
+    Raises
+    ------
+    covphoto.errors.InputError
+    """
+    from covphoto.errors import InputError
+
+    out: dict[str, Any] = {}
+    for key, value in options.items():
+        kind = TELLO_OPTIONS.get(key)
+        if kind is None:
+            raise InputError(f"tello.{key} is not a known field (known: {', '.join(sorted(TELLO_OPTIONS))})")
+        ok = isinstance(value, kind) and not (kind in (int, float) and isinstance(value, bool))
+        if kind is float and isinstance(value, int) and not isinstance(value, bool):
+            value, ok = float(value), True
+        if not ok or (kind is float and not math.isfinite(value)):
+            raise InputError(f"tello.{key} must be a {kind.__name__}, got {value!r}")
+        out[key] = value
+    if out.get("pose", "pads") not in ("pads", "mocap-json", "mocap-mavlink"):
+        raise InputError(f"tello.pose must be pads, mocap-json or mocap-mavlink, got {out['pose']!r}")
+    for k, p in enumerate(out.get("pads", [])):
+        if (not isinstance(p, list) or len(p) not in (3, 4) or not all(isinstance(x, (int, float)) for x in p)
+                or isinstance(p[0], bool) or not float(p[0]).is_integer() or not 1 <= p[0] <= 8):
+            raise InputError(f"tello.pads[{k}] must be [id 1..8, east, north, heading_deg], got {p!r}")
+    if out.get("pose", "pads") == "pads" and not out.get("pads"):
+        raise InputError("tello.pads: list the mission pads as [id, east, north, heading_deg] (pose = \"pads\")")
+    for key in ("command_port", "state_port", "video_port"):
+        if key in out and not 0 <= out[key] <= 65535:
+            raise InputError(f"tello.{key} must be 0..65535, got {out[key]}")
+    for key in ("top_speed", "keepalive_s"):
+        if key in out and not out[key] > 0:
+            raise InputError(f"tello.{key} must be > 0, got {out[key]}")
+    if "keepalive_s" in out and not out["keepalive_s"] < 15.0:
+        raise InputError("tello.keepalive_s must be below the SDK's 15 s auto-land")
+    return out
+
+
 def make_tello_fleet(
     vehicles: Sequence[Any],
     options: Mapping[str, Any] | None = None,
@@ -698,7 +744,7 @@ def make_tello_fleet(
     capture_dir : path
         Where photos are written.
     """
-    opt = dict(options or {})
+    opt = validate_tello_options(options or {})
     clock = clock or MonotonicClock()
     kind = opt.get("pose", "pads")
     names = [v.name or f"tello{k + 1}" for k, v in enumerate(vehicles)]
@@ -706,8 +752,6 @@ def make_tello_fleet(
     if kind == "pads":
         pads = [PadLocation(int(p[0]), float(p[1]), float(p[2]), math.radians(float(p[3]) if len(p) > 3 else 0.0))
                 for p in opt.get("pads", [])]
-        if not pads:
-            raise ValueError("tello.pads: list the mission pads as [id, east, north, heading_deg]")
         pose: PoseSource = MissionPadPose(pads, start=starts)
     elif kind == "mocap-json":
         host, _, port = str(opt.get("mocap", "0.0.0.0:14600")).rpartition(":")
@@ -715,15 +759,28 @@ def make_tello_fleet(
     elif kind == "mocap-mavlink":
         systems = opt.get("mocap_systems") or {n: k + 1 for k, n in enumerate(names)}
         pose = MocapMavlinkPose(str(opt.get("mocap", "udpin:0.0.0.0:14445")), systems, clock=clock.now)
-    else:
-        raise ValueError(f"tello.pose must be 'pads', 'mocap-json' or 'mocap-mavlink', got {kind!r}")
-    link = TelloLink(
-        str(opt.get("bind", "0.0.0.0")), int(opt.get("command_port", 8889)), int(opt.get("state_port", 8890)),
-        None if not opt.get("camera", True) else int(opt.get("video_port", 11111)), clock=clock.now,
-    )
+    else:  # validate_tello_options allows no other
+        raise AssertionError(kind)
+    from covphoto.errors import InputError
+
+    addresses = []
+    for k, v in enumerate(vehicles):
+        try:
+            addresses.append(parse_address(v.connect))
+        except ValueError:
+            pose.close()
+            raise InputError(f"vehicles[{k}].connect {v.connect!r}: expected tello://IP[:PORT]") from None
+    try:
+        link = TelloLink(
+            str(opt.get("bind", "0.0.0.0")), int(opt.get("command_port", 8889)), int(opt.get("state_port", 8890)),
+            None if not opt.get("camera", True) else int(opt.get("video_port", 11111)), clock=clock.now,
+        )
+    except OSError as exc:  # e.g. another Tello program holds UDP 8889/8890/11111
+        pose.close()
+        raise InputError(f"tello.bind / ports: cannot listen ({exc})") from None
     out = []
-    for name, v in zip(names, vehicles):
-        ch = link.add(name, parse_address(v.connect))
+    for name, addr in zip(names, addresses):
+        ch = link.add(name, addr)
         out.append(TelloVehicle(
             ch, pose, start=starts[name], heading=math.radians(float(opt.get("heading_deg", 90.0))),
             top_speed=float(opt.get("top_speed", 1.0)), camera=bool(opt.get("camera", True)),
@@ -764,4 +821,4 @@ def open_tello_vehicles(cfg: Any, clock: Clock, *, stream_rate_hz: float | None 
     return list(fleet.vehicles), fleet.close
 
 
-__all__ = ["open_tello_vehicles", "set_station_mode", "TelloVehicle", "TelloFleet", "make_tello_fleet", "rc_from_velocity", "parse_address", "TelloError"]
+__all__ = ["open_tello_vehicles", "validate_tello_options", "set_station_mode", "TelloVehicle", "TelloFleet", "make_tello_fleet", "rc_from_velocity", "parse_address", "TelloError"]

@@ -366,3 +366,17 @@ def test_pads_dead_reckoning_bridges_a_short_gap() -> None:
     assert src.dead_reckoned > 0
     assert max(errors) < 0.05  # dm/s velocities over 1.5 s
     assert not fresh[-1]  # beyond dead_reckon_s the pose goes stale: no position rather than a guess
+
+
+def test_tello_options_are_validated_naming_the_field() -> None:
+    from covphoto.errors import InputError
+    from mission.tello import validate_tello_options
+
+    ok = validate_tello_options({"pose": "pads", "pads": [[1, 0.0, 0.0, 0], [2, 1, 1]], "top_speed": 1})
+    assert ok["top_speed"] == 1.0
+    bad = [({"pose": "gps"}, "tello.pose"), ({"pads": [[9, 0, 0]]}, "tello.pads[0]"), ({}, "tello.pads"),
+           ({"pose": "mocap-json", "keepalive_s": 20.0}, "tello.keepalive_s"), ({"pose": "mocap-json", "speed": 1}, "tello.speed"),
+           ({"pose": "mocap-json", "state_port": "8890"}, "tello.state_port"), ({"pose": "mocap-json", "camera": 1}, "tello.camera")]
+    for opts, field in bad:
+        with pytest.raises(InputError, match=field.replace("[", r"\[").replace("]", r"\]")):
+            validate_tello_options(opts)
