@@ -153,7 +153,8 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     flown: dict[str, Any] = {}
     if args.fly:
-        dirs, flown = _fly_sets(world, camera, configs, out, args.altitude, progress, phi, args.radius, args.seed)
+        dirs, flown = _fly_sets(world, camera, configs, out, args.altitude, progress, phi, args.radius, args.seed,
+                                args.controller)
         planned = configs
         configs = {k: flown[k]["positions"] if len(flown[k]["positions"]) else planned[k] for k in planned}
     else:
@@ -162,6 +163,10 @@ def run(args: argparse.Namespace) -> int:
 
     results: dict[str, dict[str, Any]] = {}
     rec = open_recording(args, "compare")
+    if rec is not None:
+        rec.log_region(region.vertices)
+        rec.log_density(phi, region)
+        _log_images(rec, dirs, camera, args.altitude)
     t0 = time.perf_counter()
     for name in CONFIGS:
         r = reconstruct(dirs[name], out / "colmap" / name, camera_params=camera.colmap_params, seed=args.seed)
@@ -214,6 +219,23 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _log_images(rec: Any, dirs: dict[str, Path], camera: Any, altitude: float) -> None:
+    """Every image of every set at its nadir pose (camera x east, y south, z down at yaw 0)."""
+    import csv
+
+    import cv2
+
+    for name, d in dirs.items():
+        with open(d / "positions.csv") as fh:
+            for row in csv.DictReader(fh):
+                img = cv2.imread(str(d / row["image"]), cv2.IMREAD_COLOR)
+                if img is None:
+                    continue
+                T = np.diag([1.0, -1.0, -1.0, 1.0])
+                T[:3, 3] = [float(row["east"]), float(row["north"]), float(row.get("alt") or altitude)]
+                rec.log_image(f"{name}/{Path(row['image']).stem}", img[..., ::-1], T, focal_length=camera.focal)
+
+
 class _GoTo:
     """Nominal velocities that fly each vehicle to its own fixed target (grid and random sets).
 
@@ -241,7 +263,8 @@ class _GoTo:
 
 
 def _fly_sets(world: Any, camera: Any, configs: dict[str, np.ndarray], out: Path, altitude: float,
-              progress: _Progress, phi: Any, radius: float, seed: int) -> tuple[dict[str, Path], dict[str, Any]]:
+              progress: _Progress, phi: Any, radius: float, seed: int, controller: str = "refined"
+              ) -> tuple[dict[str, Path], dict[str, Any]]:
     """Capture each configuration through the simulated MAVLink fleet.
 
     For each set, simulated PX4 vehicles (``sim.SimFleet``, the world's camera
@@ -269,7 +292,7 @@ def _fly_sets(world: Any, camera: Any, configs: dict[str, np.ndarray], out: Path
     renderer = make_renderer(world, camera)
     n = len(next(iter(configs.values())))
     base = default_mission().with_overrides(density=phi.to_dict(), radius=radius, altitude=altitude, gain=2.0,
-                                            max_speed=1.0, converge_timeout_s=120.0)
+                                            max_speed=1.0, converge_timeout_s=120.0, controller=controller)
     start = sim_layout(base, n, seed)
     dirs: dict[str, Path] = {}
     flown: dict[str, Any] = {}
