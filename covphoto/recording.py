@@ -875,7 +875,7 @@ class Recorder:
     def log_image(
         self,
         name: str,
-        image: np.ndarray,
+        image: np.ndarray | str | os.PathLike[str],
         pose: np.ndarray,
         *,
         time: float | None = None,
@@ -889,7 +889,8 @@ class Recorder:
         name
             Camera or image name (e.g. the vehicle id, or ``"grid/img_003"``); one entity each.
         image
-            (h, w) or (h, w, 3) uint8 image, RGB.
+            (h, w) or (h, w, 3) uint8 image, RGB; or the path of an image file, read on the
+            recorder's worker thread (so a flight loop does not pay for decoding it).
         pose
             (4, 4) camera-to-region transform, camera axes x right, y down, z forward
             (OpenCV / COLMAP convention); a nadir camera looks along -z of the region frame.
@@ -904,6 +905,13 @@ class Recorder:
             return
         rr, s = self._rr, self.stream
         cam = "/world/cameras/" + "/".join(entity_id(part) for part in str(name).split("/"))
+        if isinstance(image, (str, os.PathLike)):
+            import cv2
+
+            raw = cv2.imread(os.fspath(image), cv2.IMREAD_COLOR)
+            if raw is None:
+                raise ValueError(f"log_image: cannot read {image}")
+            image = cv2.cvtColor(raw, cv2.COLOR_BGR2RGB)
         img = np.asarray(image)
         h, w = img.shape[:2]
         T = np.asarray(pose, dtype=float)

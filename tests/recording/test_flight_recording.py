@@ -52,8 +52,6 @@ def _observe(rec: recording.Recorder, fleet, clock, t0: float, stop: threading.E
 
 @pytest.mark.slow
 def test_simulated_flight_recording_agrees_with_the_fleet(tmp_path, capsys):
-    import cv2
-
     from mission.backends import open_vehicles
     from mission.clock import MonotonicClock
     from mission.config import build_coverage, default_mission
@@ -94,13 +92,12 @@ def test_simulated_flight_recording_agrees_with_the_fleet(tmp_path, capsys):
     t_end = clock.now() - t0
     for c in result.captures:
         path = urlparse(c.file_url).path if c.file_url.startswith("file:") else c.file_url
-        img = cv2.imread(path) if path else None
-        if img is None or c.position is None:
+        if not path or c.position is None:
             continue
         pose = np.eye(4)
         pose[:3, :3] = np.diag([1.0, -1.0, -1.0])  # nadir camera: looks down, image up is north
         pose[:3, 3] = [c.position[0], c.position[1], c.relative_alt or cfg.altitude]
-        rec.log_image(c.vehicle, cv2.cvtColor(img, cv2.COLOR_BGR2RGB), pose, time=t_end)
+        rec.log_image(c.vehicle, path, pose, time=t_end)  # the file is read on the recorder's thread
         rec.log_event(t_end, f"{c.vehicle} captured image {c.index}", vehicle=c.vehicle, kind="capture")
     out = result.to_dict()
     if len(result.active) >= 2:  # the held configuration and its costs, as the fleet reports them

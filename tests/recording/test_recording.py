@@ -157,11 +157,17 @@ def test_images_point_cloud_and_table(tmp_path):
     pose[:3, :3] = np.diag([1.0, -1.0, -1.0])  # nadir
     pose[:3, 3] = [0.5, 0.5, 1.2]
     rec.log_image("grid/img_000", rng.integers(0, 255, (60, 80, 3), dtype=np.uint8), pose, time=1.0)
+    import cv2
+
+    png = tmp_path / "img_001.png"
+    cv2.imwrite(str(png), rng.integers(0, 255, (40, 50, 3), dtype=np.uint8))
+    rec.log_image("grid/img_001", png, pose, time=2.0)  # a file, read on the worker thread
     rec.log_point_cloud(rng.uniform(size=(123, 3)), rng.integers(0, 255, (123, 3)), np.stack([pose, pose]), name="grid")
     rec.log_table("| config | points |\n|---|---|\n| grid | 123 |\n")
     rec.close(announce=False)
     paths = set(RrdReader(path).store().schema().entity_paths())
-    assert {"/world/cameras/grid/img_000", "/world/cameras/grid/img_000/image", "/reconstruction/grid/points",
+    assert {"/world/cameras/grid/img_000", "/world/cameras/grid/img_000/image", "/world/cameras/grid/img_001/image",
+            "/reconstruction/grid/points",
             "/reconstruction/grid/cameras", "/comparison"} <= paths
     pts = _chunks(path, "/reconstruction/grid/points")
     col = pts[0].to_record_batch().column("Points3D:positions")
