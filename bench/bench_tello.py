@@ -100,15 +100,19 @@ def main() -> None:
         print(f"{f'{args.drones} drones, one link':<28}{s50:>10.3f}{s99:>10.3f}{s50 / b50:>8.2f}")
 
         times = rc_times(drones, emu)
-        pose = MissionPadPose([PadLocation(p.id, p.east, p.north) for p in pads],
-                              start={c.name: (d.east, d.north) for c, d in zip(chans, drones)})
+        pose = MissionPadPose(
+            [PadLocation(p.id, p.east, p.north) for p in pads],
+            start={c.name: (d.east, d.north) for c, d in zip(chans, drones)},
+        )
         vs = [TelloVehicle(c, pose, start=(d.east, d.north)) for c, d in zip(chans, drones)]
         threads = []
         for v in vs:
+
             def go(v=v) -> None:
                 v.connect(5)
                 v.arm(2)
                 v.takeoff(0.8, 20)
+
             threads.append(threading.Thread(target=go))
         for t in threads:
             t.start()
@@ -135,8 +139,10 @@ def main() -> None:
         print(f"\nrc stream of {args.drones} vehicles at 20 Hz for {fly_s:g} s (as the emulator received it)")
         print(f"{'':<28}{'min rate Hz':>12}{'max gap ms':>12}")
         print(f"{'velocity control':<28}{min(rates):>12.1f}{1000 * max(gaps):>12.1f}")
-        print(f"\nkeep-alive while hovering {fly_s:g} s: longest silence {silence:.2f} s"
-              f" (keepalive_s 5, SDK auto-land 15 s)")
+        print(
+            f"\nkeep-alive while hovering {fly_s:g} s: longest silence {silence:.2f} s"
+            f" (keepalive_s 5, SDK auto-land 15 s)"
+        )
         for v in vs:
             v.land(15)
             v.close()

@@ -199,7 +199,11 @@ class TelloVehicle(Vehicle):
         p = self.pose_source.pose(self.name)
         if p is not None and now - p.time <= self.pose_timeout:
             return p
-        if isinstance(self.pose_source, MissionPadPose) and not self._flying and self.channel.state_age() <= self.state_timeout:
+        if (
+            isinstance(self.pose_source, MissionPadPose)
+            and not self._flying
+            and self.channel.state_age() <= self.state_timeout
+        ):
             # pads are not seen from the ground: a drone that has not flown is where it was put
             st = self.channel.state
             if st is not None and st.h <= 0:
@@ -255,22 +259,38 @@ class TelloVehicle(Vehicle):
             mode, flying, armed = self._mode, self._flying, self._armed
             texts = tuple(self._texts)
         phase = {
-            "ground": Phase.ON_GROUND, "takeoff": Phase.TAKING_OFF, "hover": Phase.HOLDING, "rc": Phase.VELOCITY,
-            "land": Phase.LANDING, "return": Phase.RETURNING, "climb": Phase.IN_AIR, "lost": Phase.UNKNOWN,
+            "ground": Phase.ON_GROUND,
+            "takeoff": Phase.TAKING_OFF,
+            "hover": Phase.HOLDING,
+            "rc": Phase.VELOCITY,
+            "land": Phase.LANDING,
+            "return": Phase.RETURNING,
+            "climb": Phase.IN_AIR,
+            "lost": Phase.UNKNOWN,
         }.get(mode, Phase.UNKNOWN)
         return VehicleState(
-            name=self.name, connected=age <= self.state_timeout, heartbeat_age=age, armed=armed, mode=mode,
-            phase=phase, landed=not flying, position=None if pose is None else np.array([pose.east, pose.north]),
-            altitude=alt if pose is not None else None, velocity=vel,
-            battery=None if st is None else st.bat / 100.0, time=now, messages=texts,
+            name=self.name,
+            connected=age <= self.state_timeout,
+            heartbeat_age=age,
+            armed=armed,
+            mode=mode,
+            phase=phase,
+            landed=not flying,
+            position=None if pose is None else np.array([pose.east, pose.north]),
+            altitude=alt if pose is not None else None,
+            velocity=vel,
+            battery=None if st is None else st.bat / 100.0,
+            time=now,
+            messages=texts,
         )
 
     # -- commands --------------------------------------------------------------------------
 
     def _command(self, text: str, timeout: float | None = None, retries: int | None = None) -> str:
         try:
-            return self.channel.send(text, timeout=timeout or self.command_timeout,
-                                     retries=self.retries if retries is None else retries)
+            return self.channel.send(
+                text, timeout=timeout or self.command_timeout, retries=self.retries if retries is None else retries
+            )
         except TelloRefused as exc:
             raise CommandDenied(str(exc)) from None
         except TelloTimeout as exc:
@@ -357,7 +377,10 @@ class TelloVehicle(Vehicle):
 
     def _takeoff_once(self, deadline: float) -> None:
         """Send ``takeoff`` until the state stream shows it airborne; never take off twice."""
-        airborne = lambda: (self.channel.state or _NOSTATE).h >= 30  # noqa: E731
+
+        def airborne() -> bool:
+            return (self.channel.state or _NOSTATE).h >= 30
+
         while True:
             try:
                 self._command("takeoff", timeout=max(0.5, min(TAKEOFF_REPLY_S, deadline - self.clock.now())), retries=0)
@@ -450,8 +473,10 @@ class TelloVehicle(Vehicle):
         self._note("landing")
         self.channel.send_nowait("rc 0 0 0 0")
         self._begin("land")
-        on_ground = lambda: (self.channel.state_age() < self.state_timeout  # noqa: E731
-                             and (self.channel.state or _NOSTATE).h <= 0)
+
+        def on_ground() -> bool:
+            return self.channel.state_age() < self.state_timeout and (self.channel.state or _NOSTATE).h <= 0
+
         try:
             while True:
                 try:
@@ -593,8 +618,15 @@ class TelloVehicle(Vehicle):
             self.capture_dir.mkdir(parents=True, exist_ok=True)
             path = self.capture_dir / f"{self.name}_{index:03d}.png"
             cv2.imwrite(str(path), cv2.cvtColor(got[0], cv2.COLOR_RGB2BGR))
-            meta = {"vehicle": self.name, "index": index, "east": pose.east, "north": pose.north,
-                    "alt": pose.alt, "heading": pose.heading, "frame_delay_s": got[1] - t0}
+            meta = {
+                "vehicle": self.name,
+                "index": index,
+                "east": pose.east,
+                "north": pose.north,
+                "alt": pose.alt,
+                "heading": pose.heading,
+                "frame_delay_s": got[1] - t0,
+            }
             path.with_suffix(".json").write_text(json.dumps(meta, indent=1))
             url = path.resolve().as_uri()
         quat = None
@@ -602,9 +634,14 @@ class TelloVehicle(Vehicle):
             yaw_ned = math.pi / 2 - pose.heading  # camera attitude as MAVLink reports it: NED yaw
             quat = (math.cos(yaw_ned / 2), 0.0, 0.0, math.sin(yaw_ned / 2))
         rec = CaptureRecord(
-            vehicle=self.name, index=index, ok=ok, time=time.time(),
+            vehicle=self.name,
+            index=index,
+            ok=ok,
+            time=time.time(),
             relative_alt=None if pose is None else pose.alt,
-            position=None if pose is None else (pose.east, pose.north), quaternion=quat, file_url=url,
+            position=None if pose is None else (pose.east, pose.north),
+            quaternion=quat,
+            file_url=url,
             extra={} if got is None else {"shape": list(got[0].shape)},
         )
         with self._lock:
@@ -664,7 +701,7 @@ def parse_address(connect: str) -> tuple[str, int]:
     """``"tello://192.168.1.21"``, ``"192.168.1.21:8889"`` -> (ip, port); the SDK port 8889 by default."""
     text = connect.strip()
     if text.startswith("tello://"):
-        text = text[len("tello://"):]
+        text = text[len("tello://") :]
     host, _, port = text.rpartition(":") if ":" in text else (text, "", "8889")
     if not host:
         raise ValueError(f"bad Tello address {connect!r}")
@@ -672,9 +709,19 @@ def parse_address(connect: str) -> tuple[str, int]:
 
 
 TELLO_OPTIONS = {
-    "pose": str, "pads": list, "mocap": str, "mocap_systems": dict, "bind": str, "command_port": int,
-    "state_port": int, "video_port": int, "top_speed": float, "heading_deg": float, "camera": bool,
-    "keepalive_s": float, "capture_dir": str,
+    "pose": str,
+    "pads": list,
+    "mocap": str,
+    "mocap_systems": dict,
+    "bind": str,
+    "command_port": int,
+    "state_port": int,
+    "video_port": int,
+    "top_speed": float,
+    "heading_deg": float,
+    "camera": bool,
+    "keepalive_s": float,
+    "capture_dir": str,
 }
 
 
@@ -701,11 +748,17 @@ def validate_tello_options(options: Mapping[str, Any]) -> dict[str, Any]:
     if out.get("pose", "pads") not in ("pads", "mocap-json", "mocap-mavlink"):
         raise InputError(f"tello.pose must be pads, mocap-json or mocap-mavlink, got {out['pose']!r}")
     for k, p in enumerate(out.get("pads", [])):
-        if (not isinstance(p, list) or len(p) not in (3, 4) or not all(isinstance(x, (int, float)) for x in p)
-                or isinstance(p[0], bool) or not float(p[0]).is_integer() or not 1 <= p[0] <= 8):
+        if (
+            not isinstance(p, list)
+            or len(p) not in (3, 4)
+            or not all(isinstance(x, (int, float)) for x in p)
+            or isinstance(p[0], bool)
+            or not float(p[0]).is_integer()
+            or not 1 <= p[0] <= 8
+        ):
             raise InputError(f"tello.pads[{k}] must be [id 1..8, east, north, heading_deg], got {p!r}")
     if out.get("pose", "pads") == "pads" and not out.get("pads"):
-        raise InputError("tello.pads: list the mission pads as [id, east, north, heading_deg] (pose = \"pads\")")
+        raise InputError('tello.pads: list the mission pads as [id, east, north, heading_deg] (pose = "pads")')
     for key in ("command_port", "state_port", "video_port"):
         if key in out and not 0 <= out[key] <= 65535:
             raise InputError(f"tello.{key} must be 0..65535, got {out[key]}")
@@ -750,8 +803,10 @@ def make_tello_fleet(
     names = [v.name or f"tello{k + 1}" for k, v in enumerate(vehicles)]
     starts = {n: tuple(v.home_offset) if v.home_offset is not None else (0.0, 0.0) for n, v in zip(names, vehicles)}
     if kind == "pads":
-        pads = [PadLocation(int(p[0]), float(p[1]), float(p[2]), math.radians(float(p[3]) if len(p) > 3 else 0.0))
-                for p in opt.get("pads", [])]
+        pads = [
+            PadLocation(int(p[0]), float(p[1]), float(p[2]), math.radians(float(p[3]) if len(p) > 3 else 0.0))
+            for p in opt.get("pads", [])
+        ]
         pose: PoseSource = MissionPadPose(pads, start=starts)
     elif kind == "mocap-json":
         host, _, port = str(opt.get("mocap", "0.0.0.0:14600")).rpartition(":")
@@ -772,8 +827,11 @@ def make_tello_fleet(
             raise InputError(f"vehicles[{k}].connect {v.connect!r}: expected tello://IP[:PORT]") from None
     try:
         link = TelloLink(
-            str(opt.get("bind", "0.0.0.0")), int(opt.get("command_port", 8889)), int(opt.get("state_port", 8890)),
-            None if not opt.get("camera", True) else int(opt.get("video_port", 11111)), clock=clock.now,
+            str(opt.get("bind", "0.0.0.0")),
+            int(opt.get("command_port", 8889)),
+            int(opt.get("state_port", 8890)),
+            None if not opt.get("camera", True) else int(opt.get("video_port", 11111)),
+            clock=clock.now,
         )
     except OSError as exc:  # e.g. another Tello program holds UDP 8889/8890/11111
         pose.close()
@@ -781,17 +839,30 @@ def make_tello_fleet(
     out = []
     for name, addr in zip(names, addresses):
         ch = link.add(name, addr)
-        out.append(TelloVehicle(
-            ch, pose, start=starts[name], heading=math.radians(float(opt.get("heading_deg", 90.0))),
-            top_speed=float(opt.get("top_speed", 1.0)), camera=bool(opt.get("camera", True)),
-            capture_dir=capture_dir, clock=clock, keepalive_s=float(opt.get("keepalive_s", KEEPALIVE_S)),
-            stream_rate_hz=stream_rate_hz,
-        ))
+        out.append(
+            TelloVehicle(
+                ch,
+                pose,
+                start=starts[name],
+                heading=math.radians(float(opt.get("heading_deg", 90.0))),
+                top_speed=float(opt.get("top_speed", 1.0)),
+                camera=bool(opt.get("camera", True)),
+                capture_dir=capture_dir,
+                clock=clock,
+                keepalive_s=float(opt.get("keepalive_s", KEEPALIVE_S)),
+                stream_rate_hz=stream_rate_hz,
+            )
+        )
     return TelloFleet(link, pose, out)
 
 
-def set_station_mode(ssid: str, password: str, address: tuple[str, int] = ("192.168.10.1", 8889),
-                     timeout: float = 3.0, bind: str = "0.0.0.0") -> str:
+def set_station_mode(
+    ssid: str,
+    password: str,
+    address: tuple[str, int] = ("192.168.10.1", 8889),
+    timeout: float = 3.0,
+    bind: str = "0.0.0.0",
+) -> str:
     """Put one Tello EDU in station mode: ``command`` then ``ap SSID PASS`` (it reboots onto that network).
 
     Run it once per drone while joined to the drone's own Wi-Fi (it is then at
@@ -806,8 +877,9 @@ def set_station_mode(ssid: str, password: str, address: tuple[str, int] = ("192.
         return ch.send(f"ap {ssid} {password}", timeout=timeout, retries=0)
 
 
-def open_tello_vehicles(cfg: Any, clock: Clock, *, stream_rate_hz: float | None = None,
-                        capture_dir: str | os.PathLike | None = None) -> tuple[list[Vehicle], Any]:
+def open_tello_vehicles(
+    cfg: Any, clock: Clock, *, stream_rate_hz: float | None = None, capture_dir: str | os.PathLike | None = None
+) -> tuple[list[Vehicle], Any]:
     """The hook for ``mission.backends.open_vehicles`` when ``cfg.backend == "tello"``.
 
     Same contract as the MAVLink backends: the vehicles of ``cfg.vehicles`` and
@@ -816,9 +888,24 @@ def open_tello_vehicles(cfg: Any, clock: Clock, *, stream_rate_hz: float | None 
     :func:`make_tello_fleet`).
     """
     opts = dict((getattr(cfg, "extra", None) or {}).get("tello", {}))
-    fleet = make_tello_fleet(cfg.vehicles, opts, clock=clock, capture_dir=capture_dir or opts.get("capture_dir"),
-                             stream_rate_hz=stream_rate_hz or 20.0)
+    fleet = make_tello_fleet(
+        cfg.vehicles,
+        opts,
+        clock=clock,
+        capture_dir=capture_dir or opts.get("capture_dir"),
+        stream_rate_hz=stream_rate_hz or 20.0,
+    )
     return list(fleet.vehicles), fleet.close
 
 
-__all__ = ["open_tello_vehicles", "validate_tello_options", "set_station_mode", "TelloVehicle", "TelloFleet", "make_tello_fleet", "rc_from_velocity", "parse_address", "TelloError"]
+__all__ = [
+    "open_tello_vehicles",
+    "validate_tello_options",
+    "set_station_mode",
+    "TelloVehicle",
+    "TelloFleet",
+    "make_tello_fleet",
+    "rc_from_velocity",
+    "parse_address",
+    "TelloError",
+]

@@ -118,7 +118,24 @@ class TelloState:
         return self.mid > 0
 
 
-_INT_KEYS = ("mid", "x", "y", "z", "pitch", "roll", "yaw", "vgx", "vgy", "vgz", "templ", "temph", "tof", "h", "bat", "time")
+_INT_KEYS = (
+    "mid",
+    "x",
+    "y",
+    "z",
+    "pitch",
+    "roll",
+    "yaw",
+    "vgx",
+    "vgy",
+    "vgz",
+    "templ",
+    "temph",
+    "tof",
+    "h",
+    "bat",
+    "time",
+)
 _FLOAT_KEYS = ("baro", "agx", "agy", "agz")
 # A line must carry these to be a state line (a stray "ok" or garbage is not).
 _REQUIRED = ("pitch", "roll", "yaw", "h", "bat")
@@ -203,7 +220,15 @@ class TelloChannel:
         #: Host time of the last datagram sent to the drone (any command, rc included).
         self.last_sent = -math.inf
         #: Counters for the operator and the tests.
-        self.stats = {"sent": 0, "replies": 0, "timeouts": 0, "bad_replies": 0, "refused": 0, "states": 0, "video_bytes": 0}
+        self.stats = {
+            "sent": 0,
+            "replies": 0,
+            "timeouts": 0,
+            "bad_replies": 0,
+            "refused": 0,
+            "states": 0,
+            "video_bytes": 0,
+        }
 
     # -- receive side (called from the link's threads) -------------------------
 
@@ -359,7 +384,9 @@ class TelloLink:
             threading.Thread(target=self._recv_loop, args=(self._state, "state"), name="tello-state", daemon=True),
         ]
         if self._video is not None:
-            self._threads.append(threading.Thread(target=self._recv_loop, args=(self._video, "video"), name="tello-video", daemon=True))
+            self._threads.append(
+                threading.Thread(target=self._recv_loop, args=(self._video, "video"), name="tello-video", daemon=True)
+            )
         for t in self._threads:
             t.start()
 

@@ -99,8 +99,12 @@ class MissionPadPose(PoseSource):
         Where each drone sits before take-off, to pick among pads of one id.
     """
 
-    def __init__(self, pads: Sequence[PadLocation], start: Mapping[str, tuple[float, float]] | None = None,
-                 dead_reckon_s: float = 1.5) -> None:
+    def __init__(
+        self,
+        pads: Sequence[PadLocation],
+        start: Mapping[str, tuple[float, float]] | None = None,
+        dead_reckon_s: float = 1.5,
+    ) -> None:
         if not pads:
             raise ValueError("a mission-pad pose source needs at least one pad")
         self.pads = list(pads)
@@ -122,8 +126,13 @@ class MissionPadPose(PoseSource):
             dt = max(0.0, state.received - last.time)
             c, s = math.cos(boot), math.sin(boot)
             vx, vy = state.vgx / 10.0, state.vgy / 10.0  # dm/s along power-on forward / right
-            self._last[name] = Pose(last.east + (vx * c + vy * s) * dt, last.north + (vx * s - vy * c) * dt,
-                                    state.h / 100.0, boot - math.radians(state.yaw), state.received)
+            self._last[name] = Pose(
+                last.east + (vx * c + vy * s) * dt,
+                last.north + (vx * s - vy * c) * dt,
+                state.h / 100.0,
+                boot - math.radians(state.yaw),
+                state.received,
+            )
             self.dead_reckoned += 1
 
     def feed_state(self, name: str, state: TelloState) -> None:
@@ -192,9 +201,16 @@ class MocapUdpJsonPose(PoseSource):
                     vals = [float(b["x"]), float(b["y"]), float(b.get("z", math.nan))]
                     yaw = b.get("yaw")
                     heading = None if yaw is None else float(yaw)
-                    if not all(math.isfinite(v) for v in vals[:2]) or (heading is not None and not math.isfinite(heading)):
+                    if not all(math.isfinite(v) for v in vals[:2]) or (
+                        heading is not None and not math.isfinite(heading)
+                    ):
                         raise ValueError("non-finite pose")
-                    parsed.append((str(b["name"]), Pose(vals[0], vals[1], vals[2] if math.isfinite(vals[2]) else None, heading, now)))
+                    parsed.append(
+                        (
+                            str(b["name"]),
+                            Pose(vals[0], vals[1], vals[2] if math.isfinite(vals[2]) else None, heading, now),
+                        )
+                    )
             except (ValueError, KeyError, TypeError):
                 self.bad_datagrams += 1
                 continue
@@ -269,8 +285,13 @@ class MocapMavlinkPose(PoseSource):
             if not all(math.isfinite(v) for v in vals):
                 self.ignored += 1
                 continue
-            pose = Pose(east=float(msg.y), north=float(msg.x), alt=-float(msg.z),
-                        heading=math.pi / 2 - _yaw_ned(msg.q), time=self.clock())
+            pose = Pose(
+                east=float(msg.y),
+                north=float(msg.x),
+                alt=-float(msg.z),
+                heading=math.pi / 2 - _yaw_ned(msg.q),
+                time=self.clock(),
+            )
             with self._lock:
                 self._poses[name] = pose
 

@@ -73,8 +73,28 @@ LOW_BATTERY = 10  # percent: lands, refuses takeoff
 STATE_RATE = 10.0  # Hz (SDK)
 PAD_HEIGHTS = (0.3, 1.2)  # m, heights at which pads are detected (the range quoted for the EDU)
 
-_MOVES = {"up": (0, 0, 1), "down": (0, 0, -1), "left": (0, -1, 0), "right": (0, 1, 0), "forward": (1, 0, 0), "back": (-1, 0, 0)}
-_READS = ("speed?", "battery?", "time?", "wifi?", "sdk?", "sn?", "height?", "temp?", "attitude?", "baro?", "tof?", "acceleration?")
+_MOVES = {
+    "up": (0, 0, 1),
+    "down": (0, 0, -1),
+    "left": (0, -1, 0),
+    "right": (0, 1, 0),
+    "forward": (1, 0, 0),
+    "back": (-1, 0, 0),
+}
+_READS = (
+    "speed?",
+    "battery?",
+    "time?",
+    "wifi?",
+    "sdk?",
+    "sn?",
+    "height?",
+    "temp?",
+    "attitude?",
+    "baro?",
+    "tof?",
+    "acceleration?",
+)
 
 
 def _wrap_deg(a: float) -> int:
@@ -256,7 +276,9 @@ class EmulatedTello:
     def _begin_land(self, command: str | None) -> None:
         self.landing = True
         self.rc = (0, 0, 0, 0)
-        self.motion = _Motion(command or "", target=np.array([self.pos[0], self.pos[1], 0.0]), speed=CLIMB_SPEED, kind="land")
+        self.motion = _Motion(
+            command or "", target=np.array([self.pos[0], self.pos[1], 0.0]), speed=CLIMB_SPEED, kind="land"
+        )
 
     def _touch_down(self) -> None:
         self.flying = False
@@ -321,7 +343,11 @@ class EmulatedTello:
         return "agx:0.00;agy:0.00;agz:-1000.00;"
 
     def _control(self, word: str, args: list[str]) -> str | None:
-        ints = [int(a) for a in args if not a.startswith("m")] if word in ("go", "speed", "mdirection", "cw", "ccw") or word in _MOVES else []
+        ints = (
+            [int(a) for a in args if not a.startswith("m")]
+            if word in ("go", "speed", "mdirection", "cw", "ccw") or word in _MOVES
+            else []
+        )
         if word == "command":
             return "ok"
         if word == "rc":
@@ -350,7 +376,12 @@ class EmulatedTello:
             self.flying = True
             self.takeoffs += 1
             self.rc = (0, 0, 0, 0)
-            self.motion = _Motion("takeoff", target=np.array([self.pos[0], self.pos[1], TAKEOFF_HEIGHT]), speed=CLIMB_SPEED, kind="takeoff")
+            self.motion = _Motion(
+                "takeoff",
+                target=np.array([self.pos[0], self.pos[1], TAKEOFF_HEIGHT]),
+                speed=CLIMB_SPEED,
+                kind="takeoff",
+            )
             return None
         if word == "land":
             if not self.flying:
@@ -649,7 +680,11 @@ class TelloEmulator:
                     if d.motion is None:
                         self._pending_reply[i] = None
                 lines = [(i, d.state_line()) for i, d in enumerate(self.drones)] if now >= next_state else []
-                views = [(i, d.pos.copy(), d.heading, d.downvision) for i, d in enumerate(self.drones) if d.streaming] if now >= next_frame else []
+                views = (
+                    [(i, d.pos.copy(), d.heading, d.downvision) for i, d in enumerate(self.drones) if d.streaming]
+                    if now >= next_frame
+                    else []
+                )
             last = now
             for i, line in lines:
                 self._send_state(i, line)
@@ -715,6 +750,8 @@ def grid_pads(bounds: tuple[float, float, float, float], nx: int = 2, ny: int = 
     k = 0
     for j in range(ny):
         for i in range(nx):
-            pads.append(Pad(k % 8 + 1, xmin + (i + 0.5) * (xmax - xmin) / nx, ymin + (j + 0.5) * (ymax - ymin) / ny, 0.0))
+            pads.append(
+                Pad(k % 8 + 1, xmin + (i + 0.5) * (xmax - xmin) / nx, ymin + (j + 0.5) * (ymax - ymin) / ny, 0.0)
+            )
             k += 1
     return pads

@@ -32,22 +32,35 @@ log = logging.getLogger(__name__)
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--drones", type=int, default=3, metavar="N", help="number of drones (default 3)")
     parser.add_argument("--host", default="127.0.0.1", help="address the drones listen on (default 127.0.0.1)")
-    parser.add_argument("--base-port", type=int, default=18889,
-                        help="drone k listens on BASE+k (default 18889; 0: free ports)")
+    parser.add_argument(
+        "--base-port", type=int, default=18889, help="drone k listens on BASE+k (default 18889; 0: free ports)"
+    )
     parser.add_argument("--state-port", type=int, default=8890, help="host port the state goes to (SDK: 8890)")
     parser.add_argument("--video-port", type=int, default=11111, help="host port the video goes to (SDK: 11111)")
-    parser.add_argument("--region", default="0,0,1.5,1.5", help="xmin,ymin,xmax,ymax metres (default the paper's square)")
+    parser.add_argument(
+        "--region", default="0,0,1.5,1.5", help="xmin,ymin,xmax,ymax metres (default the paper's square)"
+    )
     parser.add_argument("--pads", default="2x2", help="mission-pad grid NXxNY over the region (default 2x2)")
-    parser.add_argument("--camera", choices=("floor", "world", "none"), default="floor",
-                        help="video view: a textured floor (cheap), the synthetic world of phi1, or no video")
+    parser.add_argument(
+        "--camera",
+        choices=("floor", "world", "none"),
+        default="floor",
+        help="video view: a textured floor (cheap), the synthetic world of phi1, or no video",
+    )
     parser.add_argument("--size", default="320x240", help="video frame size WxH (default 320x240)")
     parser.add_argument("--fps", type=int, default=10, help="video frame rate (default 10)")
-    parser.add_argument("--battery-drain", type=float, default=0.12, help="percent per second in the air (default 0.12)")
+    parser.add_argument(
+        "--battery-drain", type=float, default=0.12, help="percent per second in the air (default 0.12)"
+    )
     parser.add_argument("--drop-reply", type=float, default=0.0, help="probability a reply is lost (fault drill)")
     parser.add_argument("--garbage-reply", type=float, default=0.0, help="probability a reply is junk (fault drill)")
     parser.add_argument("--seed", type=int, default=0, help="seed of start positions, texture and faults")
-    parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: run until ^C)")
-    parser.add_argument("--mission-out", metavar="FILE", help="write a mission TOML for `covphoto fly` that flies these drones")
+    parser.add_argument(
+        "--duration", type=float, default=None, help="stop after this many seconds (default: run until ^C)"
+    )
+    parser.add_argument(
+        "--mission-out", metavar="FILE", help="write a mission TOML for `covphoto fly` that flies these drones"
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object (addresses, starts, pads) on stdout")
 
 
@@ -93,17 +106,38 @@ def mission_toml(bounds, addresses, starts, pads, state_port: int, video_port: i
     xmin, ymin, xmax, ymax = bounds
     lines = [
         "# written by `covphoto sim-tello`: fly the emulated Tellos with `covphoto fly THIS_FILE`",
-        "[mission]", 'backend = "tello"', f"altitude = {altitude}", "",
-        "[region]", f"vertices = [[{xmin}, {ymin}], [{xmax}, {ymin}], [{xmax}, {ymax}], [{xmin}, {ymax}]]", "",
-        "[density]", 'preset = "phi1"', "", "[coverage]", "radius = 0.5", "",
-        "[tello]", 'pose = "pads"', 'bind = "127.0.0.1"', f"state_port = {state_port}", f"video_port = {video_port}",
+        "[mission]",
+        'backend = "tello"',
+        f"altitude = {altitude}",
+        "",
+        "[region]",
+        f"vertices = [[{xmin}, {ymin}], [{xmax}, {ymin}], [{xmax}, {ymax}], [{xmin}, {ymax}]]",
+        "",
+        "[density]",
+        'preset = "phi1"',
+        "",
+        "[coverage]",
+        "radius = 0.5",
+        "",
+        "[tello]",
+        'pose = "pads"',
+        'bind = "127.0.0.1"',
+        f"state_port = {state_port}",
+        f"video_port = {video_port}",
         "command_port = 0",
-        "pads = [" + ", ".join(f"[{p.id}, {p.east:.4f}, {p.north:.4f}, {math.degrees(p.heading):.1f}]" for p in pads) + "]",
+        "pads = ["
+        + ", ".join(f"[{p.id}, {p.east:.4f}, {p.north:.4f}, {math.degrees(p.heading):.1f}]" for p in pads)
+        + "]",
         "",
     ]
     for k, ((h, port), (e, n)) in enumerate(zip(addresses, starts)):
-        lines += ["[[vehicles]]", f'name = "tello{k + 1}"', f'connect = "tello://{h}:{port}"',
-                  f"home_offset = [{e:.4f}, {n:.4f}]", ""]
+        lines += [
+            "[[vehicles]]",
+            f'name = "tello{k + 1}"',
+            f'connect = "tello://{h}:{port}"',
+            f"home_offset = [{e:.4f}, {n:.4f}]",
+            "",
+        ]
     return "\n".join(lines)
 
 
@@ -128,20 +162,37 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--base-port out of range")
     pads = grid_pads(bounds, nx, ny)
     starts = start_positions(bounds, args.drones, args.seed)
-    drones = [EmulatedTello(east=float(e), north=float(n), pads=pads, index=k, drain_air=args.battery_drain,
-                            faults=Faults(drop_reply=args.drop_reply, garbage_reply=args.garbage_reply))
-              for k, (e, n) in enumerate(starts)]
+    drones = [
+        EmulatedTello(
+            east=float(e),
+            north=float(n),
+            pads=pads,
+            index=k,
+            drain_air=args.battery_drain,
+            faults=Faults(drop_reply=args.drop_reply, garbage_reply=args.garbage_reply),
+        )
+        for k, (e, n) in enumerate(starts)
+    ]
     renderer = None
     if args.camera == "floor":
-        renderer = FloorRenderer(bounds, size=size, pads=[(p.id, p.east, p.north, p.heading) for p in pads], seed=args.seed)
+        renderer = FloorRenderer(
+            bounds, size=size, pads=[(p.id, p.east, p.north, p.heading) for p in pads], seed=args.seed
+        )
     elif args.camera == "world":
         from covphoto import GaussianMixture
 
         renderer = world_renderer(GaussianMixture.preset("phi1"), bounds, size=size, seed=args.seed)
     addresses = [(args.host, args.base_port + k if args.base_port else 0) for k in range(args.drones)]
     try:
-        emu = TelloEmulator(drones, addresses, state_port=args.state_port, video_port=args.video_port,
-                            renderer=renderer, fps=args.fps, seed=args.seed)
+        emu = TelloEmulator(
+            drones,
+            addresses,
+            state_port=args.state_port,
+            video_port=args.video_port,
+            renderer=renderer,
+            fps=args.fps,
+            seed=args.seed,
+        )
     except OSError as exc:
         raise InputError(f"--host/--base-port: cannot listen ({exc})") from None
     stop = threading.Event()
@@ -150,10 +201,16 @@ def run(args: argparse.Namespace) -> int:
             signal.signal(s, lambda *_: stop.set())
     with emu:
         info = {
-            "drones": [{"name": f"tello{k + 1}", "address": f"{h}:{p}", "start": [float(e), float(n)]}
-                       for k, ((h, p), (e, n)) in enumerate(zip(emu.addresses, starts))],
-            "pads": [{"id": p.id, "east": p.east, "north": p.north, "heading_deg": math.degrees(p.heading)} for p in pads],
-            "state_port": args.state_port, "video_port": args.video_port, "camera": args.camera,
+            "drones": [
+                {"name": f"tello{k + 1}", "address": f"{h}:{p}", "start": [float(e), float(n)]}
+                for k, ((h, p), (e, n)) in enumerate(zip(emu.addresses, starts))
+            ],
+            "pads": [
+                {"id": p.id, "east": p.east, "north": p.north, "heading_deg": math.degrees(p.heading)} for p in pads
+            ],
+            "state_port": args.state_port,
+            "video_port": args.video_port,
+            "camera": args.camera,
         }
         if args.mission_out:
             with open(args.mission_out, "w", encoding="utf-8") as fh:
@@ -169,8 +226,17 @@ def run(args: argparse.Namespace) -> int:
         while not stop.wait(0.2):
             if args.duration is not None and time.monotonic() - t0 >= args.duration:
                 break
-        summary = [{"name": f"tello{k + 1}", "takeoffs": d.takeoffs, "landings": d.landings,
-                    "auto_landings": d.auto_landings, "emergencies": d.emergencies, "battery": round(d.battery, 1),
-                    "position": [round(float(x), 3) for x in d.pos]} for k, d in enumerate(drones)]
+        summary = [
+            {
+                "name": f"tello{k + 1}",
+                "takeoffs": d.takeoffs,
+                "landings": d.landings,
+                "auto_landings": d.auto_landings,
+                "emergencies": d.emergencies,
+                "battery": round(d.battery, 1),
+                "position": [round(float(x), 3) for x in d.pos],
+            }
+            for k, d in enumerate(drones)
+        ]
         print(json.dumps({"summary": summary}) if args.json else "\n".join(str(s) for s in summary), file=sys.stderr)
     return 0

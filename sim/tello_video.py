@@ -80,7 +80,15 @@ class FloorRenderer:
             u, v = self._tex_px(e, n)
             box = cv2.boxPoints(((u, v), (2 * half, 2 * half), -math.degrees(hd)))
             cv2.fillConvexPoly(tex, box.astype(np.int32), (245, 245, 245))
-            cv2.putText(tex, str(pid), (int(u) - half // 2, int(v) + half // 2), cv2.FONT_HERSHEY_SIMPLEX, half / 25.0, (30, 30, 200), 2)
+            cv2.putText(
+                tex,
+                str(pid),
+                (int(u) - half // 2, int(v) + half // 2),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                half / 25.0,
+                (30, 30, 200),
+                2,
+            )
         self.texture = tex
 
     def _tex_px(self, east: float, north: float) -> tuple[float, float]:
@@ -111,7 +119,9 @@ class FloorRenderer:
                 [a_v[0], a_v[1], cv_ - a_v[0] * w / 2 - a_v[1] * h / 2],
             ]
         )
-        img = cv2.warpAffine(self.texture, m, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderValue=(90, 90, 90))
+        img = cv2.warpAffine(
+            self.texture, m, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderValue=(90, 90, 90)
+        )
         return img
 
 
@@ -159,8 +169,14 @@ def chunks(data: bytes, size: int = VIDEO_CHUNK) -> list[bytes]:
     return [data[i : i + size] for i in range(0, len(data), size)]
 
 
-def world_renderer(phi: object, bounds: tuple[float, float, float, float], size: tuple[int, int] = (320, 240),
-                   altitude: float = 1.0, radius: float = 0.5, seed: int = 0) -> Renderer:
+def world_renderer(
+    phi: object,
+    bounds: tuple[float, float, float, float],
+    size: tuple[int, int] = (320, 240),
+    altitude: float = 1.0,
+    radius: float = 0.5,
+    seed: int = 0,
+) -> Renderer:
     """The synthetic world's camera (``sim.world`` + ``sim.camera``) as a Tello view.
 
     ``sim.camera`` takes yaw clockwise from north; the Tello emulator's heading

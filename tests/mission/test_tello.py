@@ -15,10 +15,12 @@ from mission.tello import TelloVehicle, parse_address, rc_from_velocity, set_sta
 from mission.tello_link import TelloLink, TelloRefused, TelloTimeout, classify_reply, parse_state
 from mission.tello_pose import MissionPadPose, MocapMavlinkPose, MocapUdpJsonPose, PadLocation, pose_from_pad
 from mission.vehicle import CommandDenied, Phase
-from sim.tello import EmulatedTello, Faults, Pad, TelloEmulator
+from sim.tello import EmulatedTello, Pad, TelloEmulator
 
-LINE = (b"mid:3;x:12;y:-7;z:95;mpry:0,0,-30;pitch:1;roll:-2;yaw:45;vgx:3;vgy:-1;vgz:0;templ:63;temph:65;"
-        b"tof:105;h:95;bat:77;baro:101.25;time:12;agx:-5.00;agy:3.00;agz:-998.00;\r\n")
+LINE = (
+    b"mid:3;x:12;y:-7;z:95;mpry:0,0,-30;pitch:1;roll:-2;yaw:45;vgx:3;vgy:-1;vgz:0;templ:63;temph:65;"
+    b"tof:105;h:95;bat:77;baro:101.25;time:12;agx:-5.00;agy:3.00;agz:-998.00;\r\n"
+)
 
 
 # -- pure parts ---------------------------------------------------------------------
@@ -100,8 +102,10 @@ def test_parse_address() -> None:
 def rig():
     """Two emulated drones on one IP, one link; yields (emu, drones, link, channels)."""
     link = TelloLink("127.0.0.1", 0, 0, None)
-    drones = [EmulatedTello(east=0.3, north=0.3, battery=87.5, index=0, pads=[Pad(1, 0.3, 0.3)]),
-              EmulatedTello(east=1.0, north=0.3, battery=55.5, index=1, pads=[Pad(1, 0.3, 0.3)])]
+    drones = [
+        EmulatedTello(east=0.3, north=0.3, battery=87.5, index=0, pads=[Pad(1, 0.3, 0.3)]),
+        EmulatedTello(east=1.0, north=0.3, battery=55.5, index=1, pads=[Pad(1, 0.3, 0.3)]),
+    ]
     emu = TelloEmulator(drones, [("127.0.0.1", 0)] * 2, state_port=link.state_port, renderer=None).start()
     chans = [link.add(f"t{k}", a) for k, a in enumerate(emu.addresses)]
     yield emu, drones, link, chans
@@ -238,8 +242,17 @@ def test_mocap_json_pose() -> None:
     try:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         s.sendto(b"not json", src.address)
-        s.sendto(json.dumps({"bodies": [{"name": "t1", "x": 0.4, "y": 0.9, "z": 1.1, "yaw": 0.5},
-                                        {"name": "t2", "x": 1.0, "y": 0.2}]}).encode(), src.address)
+        s.sendto(
+            json.dumps(
+                {
+                    "bodies": [
+                        {"name": "t1", "x": 0.4, "y": 0.9, "z": 1.1, "yaw": 0.5},
+                        {"name": "t2", "x": 1.0, "y": 0.2},
+                    ]
+                }
+            ).encode(),
+            src.address,
+        )
         s.sendto(json.dumps({"name": "t3", "x": "nan", "y": 0}).encode(), src.address)
         deadline = time.monotonic() + 2
         while src.pose("t2") is None and time.monotonic() < deadline:
@@ -296,8 +309,9 @@ def test_capture_saves_the_video_frame_at_its_pose(tmp_path) -> None:
     drone = EmulatedTello(east=0.55, north=0.45, pads=pads)
     emu = TelloEmulator([drone], [("127.0.0.1", 0)], state_port=9, video_port=9, renderer=renderer, fps=10).start()
     chan = link.add("t0", emu.addresses[0])
-    v = TelloVehicle(chan, MissionPadPose([PadLocation(1, 0.5, 0.5)]), start=(0.55, 0.45), camera=True,
-                     capture_dir=tmp_path)
+    v = TelloVehicle(
+        chan, MissionPadPose([PadLocation(1, 0.5, 0.5)]), start=(0.55, 0.45), camera=True, capture_dir=tmp_path
+    )
     try:
         v.connect(5)  # redirects state and video to the link's free ports with `port`
         assert drone.downvision and drone.streaming and drone.state_port_override == link.state_port
@@ -313,7 +327,7 @@ def test_capture_saves_the_video_frame_at_its_pose(tmp_path) -> None:
         assert rec.ok and rec.file_url.startswith("file://")
         import cv2
 
-        img = cv2.cvtColor(cv2.imread(rec.file_url[len("file://"):]), cv2.COLOR_BGR2RGB)
+        img = cv2.cvtColor(cv2.imread(rec.file_url[len("file://") :]), cv2.COLOR_BGR2RGB)
         meta = json.loads((tmp_path / "t0_001.json").read_text())
         truth = renderer(*drone.pos, drone.heading)
         mse = float(np.mean((img.astype(float) - truth.astype(float)) ** 2))
@@ -374,9 +388,15 @@ def test_tello_options_are_validated_naming_the_field() -> None:
 
     ok = validate_tello_options({"pose": "pads", "pads": [[1, 0.0, 0.0, 0], [2, 1, 1]], "top_speed": 1})
     assert ok["top_speed"] == 1.0
-    bad = [({"pose": "gps"}, "tello.pose"), ({"pads": [[9, 0, 0]]}, "tello.pads[0]"), ({}, "tello.pads"),
-           ({"pose": "mocap-json", "keepalive_s": 20.0}, "tello.keepalive_s"), ({"pose": "mocap-json", "speed": 1}, "tello.speed"),
-           ({"pose": "mocap-json", "state_port": "8890"}, "tello.state_port"), ({"pose": "mocap-json", "camera": 1}, "tello.camera")]
+    bad = [
+        ({"pose": "gps"}, "tello.pose"),
+        ({"pads": [[9, 0, 0]]}, "tello.pads[0]"),
+        ({}, "tello.pads"),
+        ({"pose": "mocap-json", "keepalive_s": 20.0}, "tello.keepalive_s"),
+        ({"pose": "mocap-json", "speed": 1}, "tello.speed"),
+        ({"pose": "mocap-json", "state_port": "8890"}, "tello.state_port"),
+        ({"pose": "mocap-json", "camera": 1}, "tello.camera"),
+    ]
     for opts, field in bad:
         with pytest.raises(InputError, match=field.replace("[", r"\[").replace("]", r"\]")):
             validate_tello_options(opts)

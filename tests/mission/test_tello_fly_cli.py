@@ -16,6 +16,13 @@ import pytest
 
 from covphoto.cli import main
 
+from sim.tello import EmulatedTello, TelloEmulator, grid_pads
+from sim.tello_cli import mission_toml
+from sim.tello_video import FloorRenderer
+
+BOUNDS = (0.0, 0.0, 1.5, 1.5)
+STARTS = [(0.3, 0.3), (1.2, 0.3), (0.75, 1.2)]
+
 
 def _fly_offers_tello() -> bool:
     import argparse
@@ -26,16 +33,11 @@ def _fly_offers_tello() -> bool:
     mission.fly.configure(p)
     return any(a.dest == "backend" and a.choices and "tello" in a.choices for a in p._actions)
 
-from sim.tello import EmulatedTello, TelloEmulator, grid_pads
-from sim.tello_cli import mission_toml
-from sim.tello_video import FloorRenderer
-
-BOUNDS = (0.0, 0.0, 1.5, 1.5)
-STARTS = [(0.3, 0.3), (1.2, 0.3), (0.75, 1.2)]
-
 
 @pytest.mark.slow
-@pytest.mark.skipif(not _fly_offers_tello(), reason="covphoto fly has no --backend tello yet (hook: mission.tello.open_tello_vehicles)")
+@pytest.mark.skipif(
+    not _fly_offers_tello(), reason="covphoto fly has no --backend tello yet (hook: mission.tello.open_tello_vehicles)"
+)
 def test_covphoto_fly_backend_tello(tmp_path, capsys) -> None:
     pads = grid_pads(BOUNDS)
     drones = [EmulatedTello(east=e, north=n, pads=pads, index=k) for k, (e, n) in enumerate(STARTS)]

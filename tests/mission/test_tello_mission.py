@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import threading
 import time
 
 import numpy as np
@@ -32,18 +31,28 @@ def _mission(emu: TelloEmulator, pads, tmp_path, timeout: float = 40.0):
     # the paper's controller: the "refined" H_h stage does not settle for n = 3 on any backend yet
     # (seen with the PX4 simulator too: `covphoto fly --sim 3 --altitude 1 --timeout 60`)
     cfg = default_mission().with_overrides(altitude=1.0, converge_timeout_s=timeout, controller="paper")
-    vehicles = tuple(VehicleConfig(connect=f"tello://{h}:{p}", name=f"tello{k + 1}", home_offset=STARTS[k])
-                     for k, (h, p) in enumerate(emu.addresses))
-    tello = {"pose": "pads", "pads": [[p.id, p.east, p.north, math.degrees(p.heading)] for p in pads],
-             "bind": "127.0.0.1", "command_port": 0, "state_port": 0, "video_port": 0,
-             "capture_dir": str(tmp_path / "captures")}
+    vehicles = tuple(
+        VehicleConfig(connect=f"tello://{h}:{p}", name=f"tello{k + 1}", home_offset=STARTS[k])
+        for k, (h, p) in enumerate(emu.addresses)
+    )
+    tello = {
+        "pose": "pads",
+        "pads": [[p.id, p.east, p.north, math.degrees(p.heading)] for p in pads],
+        "bind": "127.0.0.1",
+        "command_port": 0,
+        "state_port": 0,
+        "video_port": 0,
+        "capture_dir": str(tmp_path / "captures"),
+    }
     return dataclasses.replace(cfg, backend="tello", vehicles=vehicles, extra={"tello": tello})
 
 
 def _emulator(faults=None, camera=True):
     pads = grid_pads(BOUNDS)
-    drones = [EmulatedTello(east=e, north=n, pads=pads, index=k, faults=(faults or {}).get(k, Faults()))
-              for k, (e, n) in enumerate(STARTS)]
+    drones = [
+        EmulatedTello(east=e, north=n, pads=pads, index=k, faults=(faults or {}).get(k, Faults()))
+        for k, (e, n) in enumerate(STARTS)
+    ]
     renderer = FloorRenderer(BOUNDS, pads=[(p.id, p.east, p.north, p.heading) for p in pads]) if camera else None
     # state/video ports are given by the adapter with `port` (its sockets are on free ports)
     emu = TelloEmulator(drones, [("127.0.0.1", 0)] * 3, state_port=9, video_port=9, renderer=renderer, fps=5, seed=1)
@@ -88,7 +97,7 @@ def test_three_tellos_fly_the_coverage_mission(tmp_path) -> None:
     assert len(caps) == 3 and all(c["ok"] for c in caps)
     for c in caps:
         assert c["file_url"].startswith("file://")
-        path = c["file_url"][len("file://"):]
+        path = c["file_url"][len("file://") :]
         assert (tmp_path / "captures").as_posix() in path
         assert c["relative_alt"] == pytest.approx(1.0, abs=0.08)
     # the rc stream never paused long while flying (20 Hz target)

@@ -159,8 +159,29 @@ def test_state_line_is_what_the_sdk_sends() -> None:
     line = d.state_line()
     assert line.endswith(";\r\n")
     keys = [f.split(":")[0] for f in line.strip().split(";") if f]
-    assert keys == ["mid", "x", "y", "z", "mpry", "pitch", "roll", "yaw", "vgx", "vgy", "vgz", "templ", "temph",
-                    "tof", "h", "bat", "baro", "time", "agx", "agy", "agz"]
+    assert keys == [
+        "mid",
+        "x",
+        "y",
+        "z",
+        "mpry",
+        "pitch",
+        "roll",
+        "yaw",
+        "vgx",
+        "vgy",
+        "vgz",
+        "templ",
+        "temph",
+        "tof",
+        "h",
+        "bat",
+        "baro",
+        "time",
+        "agx",
+        "agy",
+        "agz",
+    ]
     assert parse_state(line).h == 80
 
 

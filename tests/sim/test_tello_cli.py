@@ -18,9 +18,23 @@ def test_sim_tello_serves_drones_and_stops_on_sigint(tmp_path) -> None:
     link = TelloLink("127.0.0.1", 0, 0, None)
     mission = tmp_path / "m.toml"
     proc = subprocess.Popen(
-        CMD + ["--drones", "2", "--base-port", "0", "--state-port", str(link.state_port), "--camera", "none",
-               "--json", "--mission-out", str(mission)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        CMD
+        + [
+            "--drones",
+            "2",
+            "--base-port",
+            "0",
+            "--state-port",
+            str(link.state_port),
+            "--camera",
+            "none",
+            "--json",
+            "--mission-out",
+            str(mission),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
     )
     try:
         info = json.loads(proc.stdout.readline())
@@ -40,7 +54,8 @@ def test_sim_tello_serves_drones_and_stops_on_sigint(tmp_path) -> None:
         assert doc["mission"]["backend"] == "tello"
         assert [v["connect"] for v in doc["vehicles"]] == [f"tello://{d['address']}" for d in info["drones"]]
         assert [v["home_offset"] for v in doc["vehicles"]] == [
-            [round(x, 4) for x in d["start"]] for d in info["drones"]]
+            [round(x, 4) for x in d["start"]] for d in info["drones"]
+        ]
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=10)
         assert proc.returncode == 0

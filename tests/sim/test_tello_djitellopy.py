@@ -99,9 +99,7 @@ def test_djitellopy_flies_the_emulator() -> None:
     with sdk_ports():
         with TelloEmulator([drone], [("127.0.0.1", 0)], state_port=8890, renderer=None) as emu:
             port = emu.addresses[0][1]
-            proc = subprocess.run(
-                [sys.executable, "-c", CLIENT, str(port)], capture_output=True, text=True, timeout=60
-            )
+            proc = subprocess.run([sys.executable, "-c", CLIENT, str(port)], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr[-2000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert 95 <= out["battery_before"] <= 100
