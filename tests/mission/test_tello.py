@@ -400,3 +400,46 @@ def test_tello_options_are_validated_naming_the_field() -> None:
     for opts, field in bad:
         with pytest.raises(InputError, match=field.replace("[", r"\[").replace("]", r"\]")):
             validate_tello_options(opts)
+
+
+@pytest.mark.slow
+def test_mocap_json_drives_a_drone_facing_east(rig) -> None:
+    """Pose and heading from a mocap feed (the paper's Vicon set-up): rc is rotated by the mocap heading."""
+    import threading
+
+    emu, drones, link, (a, _) = rig
+    d = drones[0]
+    d.heading = d.boot_heading = 0.0  # facing east: north is stick left
+    src = MocapUdpJsonPose("127.0.0.1", 0)
+    stop = threading.Event()
+
+    def feed() -> None:  # the mocap system: the emulator's truth at 100 Hz
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        while not stop.is_set():
+            body = {"name": "t0", "x": float(d.pos[0]), "y": float(d.pos[1]), "z": float(d.pos[2]), "yaw": d.heading}
+            s.sendto(json.dumps(body).encode(), src.address)
+            time.sleep(0.01)
+        s.close()
+
+    th = threading.Thread(target=feed, daemon=True)
+    th.start()
+    v = TelloVehicle(a, src, start=(0.3, 0.3), heading=math.pi / 2)  # a wrong power-on guess: mocap overrides it
+    try:
+        v.connect(5)
+        assert drones[0].mon is False  # no pads needed
+        v.arm(2)
+        v.takeoff(1.0, 15)
+        v.start_velocity_control(1)
+        v.set_velocity(np.array([0.0, 0.4]))  # north
+        time.sleep(1.0)
+        assert d.rc == (-40, 0, 0, 0)
+        time.sleep(0.5)
+        assert d.vel[1] == pytest.approx(0.4, abs=0.05) and abs(d.vel[0]) < 0.05
+        v.hold(2)
+        assert np.allclose(v.state().position, d.pos[:2], atol=0.02)
+        v.land(10)
+    finally:
+        v.close()
+        stop.set()
+        th.join()
+        src.close()

@@ -43,3 +43,17 @@ def test_h264_round_trip_in_datagrams() -> None:
     k = len(got) - 1
     assert got[k].shape == (240, 320, 3)
     assert psnr(got[k], sent[k]) > 28.0
+
+
+def test_world_renderer_heading_convention() -> None:
+    from covphoto import GaussianMixture
+    from sim.camera import Camera, make_renderer
+    from sim.tello_video import world_renderer
+    from sim.world import generate_world
+
+    phi = GaussianMixture.preset("phi1")
+    view = world_renderer(phi, (0.0, 0.0, 1.5, 1.5), size=(64, 48), seed=2)
+    cam = make_renderer(generate_world(phi, (0.0, 0.0, 1.5, 1.5), seed=2), Camera(width=64, height=48))
+    # facing north (heading pi/2 from east) is the camera's yaw 0; facing east is its yaw pi/2 (clockwise)
+    assert psnr(view(0.7, 0.8, 1.0, math.pi / 2), cam(0.7, 0.8, 1.0, 0.0)) > 40
+    assert psnr(view(0.7, 0.8, 1.0, 0.0), cam(0.7, 0.8, 1.0, math.pi / 2)) > 40
