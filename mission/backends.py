@@ -1,4 +1,4 @@
-"""Open the vehicles of a mission with the chosen backend (pymavlink or MAVSDK)."""
+"""Open the vehicles of a mission with the chosen backend (pymavlink, MAVSDK or the Tello adapter)."""
 
 from __future__ import annotations
 
@@ -55,4 +55,8 @@ def open_vehicles(cfg: MissionConfig, clock: Clock, *, stream_rate_hz: float | N
             runtime.close()
 
         return vehicles, close_mavsdk
-    raise InputError(f"--backend {cfg.backend!r} is not available here (pymavlink, mavsdk)")
+    if cfg.backend == "tello":
+        from mission.tello import open_tello_vehicles
+
+        return open_tello_vehicles(cfg, clock, stream_rate_hz=rate)
+    raise InputError(f"--backend {cfg.backend!r} is not available (pymavlink, mavsdk, tello)")

@@ -16,6 +16,7 @@ A complete example lives in ``mission/examples/mission.toml``.  Sections:
                    1 / (velocity lag) so real vehicles do not overshoot)
 ``[convergence]``  ``speed_threshold``, ``hold_s``, ``timeout_s``
 ``[battery]``      ``rtl_below``
+``[tello]``        Tello backend options (see :func:`mission.tello.make_tello_fleet`)
 ``[[vehicles]]``   ``connect`` URL, ``system_id``, optional ``home_offset`` [x, y]
                    (region-frame position of the vehicle's local origin; overrides
                    HOME_POSITION), ``signing_key`` (hex, 32 bytes), ``baud``
@@ -225,7 +226,15 @@ def parse_mission(doc: dict, base_dir: Path | None = None, source: str = "<missi
         Naming the first bad field (``section.field`` or ``vehicles[k].field``).
     """
     _check_unknown(doc, {"mission", "origin", "region", "density", "coverage", "safety", "convergence",
-                         "battery", "vehicles"}, "mission file")
+                         "battery", "vehicles", "tello"}, "mission file")
+    extra: dict[str, Any] = {}
+    if "tello" in doc:
+        if not isinstance(doc["tello"], dict):
+            raise InputError("[tello] must be a table")
+        from mission.tello import validate_tello_options
+
+        validate_tello_options(doc["tello"])  # raises InputError naming tello.<field>
+        extra["tello"] = dict(doc["tello"])
     base_dir = base_dir or Path(".")
     m = _table(doc, "mission")
     _check_unknown(m, {"name", "backend", "rate_hz", "altitude", "altitude_step", "step_timeout_s"}, "mission")
@@ -383,6 +392,7 @@ def parse_mission(doc: dict, base_dir: Path | None = None, source: str = "<missi
         vehicles=tuple(vehicles),
         fov_deg=fov,
         source=source,
+        extra=extra,
     )
     _check_numbers(cfg)
     return cfg

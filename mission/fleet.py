@@ -108,6 +108,9 @@ class Fleet:
     stop : threading.Event, optional
         Set it (from a signal handler) to hold and land everyone.
     timeouts : Timeouts, optional
+    offload : bool
+        Run the coverage computations in a child process (default), so that
+        they never hold this process's GIL while the setpoint stream is due.
     controller : callable, optional
         ``controller(P) -> U`` nominal velocities; default a
         :class:`~mission.controller.FleetController` of the config's kind.  If it
@@ -125,15 +128,25 @@ class Fleet:
         timeouts: Timeouts | None = None,
         controller: Callable[[np.ndarray], np.ndarray] | None = None,
         on_cycle: Callable[[dict[str, Any]], None] | None = None,
+        offload: bool = True,
     ) -> None:
         self.config = config
         self.coverage = coverage
+        # the controller's numpy work runs in a child process: it would otherwise hold the GIL
+        # long enough to delay the setpoint stream (see mission.compute)
+        self._remote = None
+        if offload:
+            from mission.compute import RemoteCoverage
+
+            self._remote = RemoteCoverage(coverage)
+        compute = self._remote or coverage
+        self.compute = compute
         self.clock = clock or MonotonicClock()
         self.stop = stop or threading.Event()
         self.timeouts = timeouts or Timeouts(takeoff=config.step_timeout_s + 10, offboard=config.step_timeout_s / 2)
         self.runners = [Runner(v, config.altitude_of(k), self.timeouts, self.clock) for k, v in enumerate(vehicles)]
         self.controller = controller or FleetController(
-            coverage, config.gain, config.max_speed, config.controller, config.refine_softness, config.refine_speed)
+            compute, config.gain, config.max_speed, config.controller, config.refine_softness, config.refine_speed)
         self.on_cycle = on_cycle
         self.min_separation = float("inf")
         self._busy: dict[str, threading.Thread] = {}
@@ -242,6 +255,8 @@ class Fleet:
                     th.join(timeout=self.timeouts.land + self.timeouts.disarm)
             self._monitor_stop.set()
             monitor.join(timeout=1.0)
+            if self._remote is not None:
+                self._remote.close()
 
         for r in self.runners:
             if r.name not in final:
@@ -371,7 +386,7 @@ class Fleet:
             if now >= next_report:
                 next_report = now + 1.0
                 history.append((now - start, {r.name: P[i].tolist() for i, r in enumerate(active)}))
-                ev = self.coverage.evaluate(P)
+                ev = self.compute.evaluate(P)
                 line = " ".join(f"{r.name}:{states[r.name].mode}" for r in self.runners)
                 log.info("mission: t=%5.1f s  H_h %.5f  H_g %.5f  max speed %.3f m/s  min sep %.3f m  [%s]",
                          now - start, ev.H_h, ev.H_g, speed, self.min_separation, line)

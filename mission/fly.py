@@ -37,7 +37,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--connect", action="append", metavar="URL", default=None,
                         help="vehicle link URL, repeatable (udpin://HOST:PORT, udpout://, tcp://, serial:///dev/X:BAUD);"
                              " append #K for system id K (default: the k-th URL is system id k)")
-    parser.add_argument("--backend", choices=("pymavlink", "mavsdk"), help="vehicle backend (default pymavlink)")
+    parser.add_argument("--backend", choices=("pymavlink", "mavsdk", "tello"),
+                        help="vehicle backend (default pymavlink)")
     parser.add_argument("--density", help="density preset (phi1, phi2) or a GaussianMixture JSON file")
     parser.add_argument("--region", help="xmin,ymin,xmax,ymax in metres, or a GeoJSON/KML polygon file")
     parser.add_argument("--radius", type=float, help="field-of-view radius r, metres")

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import os
+import socket
 import threading
 from collections import Counter
 from collections.abc import Callable
@@ -124,8 +125,15 @@ class MavLink:
         self._stop = threading.Event()
         self.counts: Counter[int] = Counter()  # messages per system id
         self.errors = 0
-        self._thread = threading.Thread(target=self._run, name=f"mavlink-rx {url}", daemon=True)
-        self._thread.start()
+        # Links with a file descriptor (UDP, TCP, serial) share one reader thread: fewer threads
+        # competing for the GIL keeps the setpoint stream on time on a loaded machine.
+        self._fd = getattr(self.conn, "fd", None)
+        self._thread = None
+        if self._fd is not None:
+            _Reader.get().add(self)
+        else:
+            self._thread = threading.Thread(target=self._run, name=f"mavlink-rx {url}", daemon=True)
+            self._thread.start()
         log.info("link %s open (%s)", url, device)
 
     # -- handlers -------------------------------------------------------------------
@@ -156,11 +164,29 @@ class MavLink:
                 self.errors += 1
                 log.debug("link %s: receive error %r", self.url, exc)
                 continue
+            if msg is not None:
+                self._dispatch(msg)
+
+    def _drain(self, limit: int = 200) -> None:
+        """Read and dispatch what is waiting (called by the shared reader)."""
+        for _ in range(limit):
+            try:
+                msg = self.conn.recv_msg()
+            except Exception as exc:  # a closed socket or a garbled frame must not kill the link
+                if self._stop.is_set():
+                    return
+                self.errors += 1
+                log.debug("link %s: receive error %r", self.url, exc)
+                return
             if msg is None:
-                continue
+                return
+            self._dispatch(msg)
+
+    def _dispatch(self, msg: object) -> None:
+        if True:
             if msg.get_type() == "BAD_DATA":
                 self.errors += 1
-                continue
+                return
             sid = msg.get_srcSystem()
             self.counts[sid] += 1
             with self._lock:
@@ -192,12 +218,74 @@ class MavLink:
         if self._stop.is_set():
             return
         self._stop.set()
-        self._thread.join(timeout=1.0)
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+        else:
+            _Reader.get().remove(self)
         try:
             self.conn.close()
         except Exception:
             pass
         log.info("link %s closed", self.url)
+
+
+class _Reader:
+    """One thread that reads every fd-backed link of the process (selector, level-triggered)."""
+
+    _instance: _Reader | None = None
+    _guard = threading.Lock()
+
+    @classmethod
+    def get(cls) -> _Reader:
+        with cls._guard:
+            if cls._instance is None:
+                cls._instance = cls()
+            return cls._instance
+
+    def __init__(self) -> None:
+        import selectors
+
+        self._sel = selectors.DefaultSelector()
+        self._lock = threading.Lock()
+        self._r, self._w = socket.socketpair()
+        self._r.setblocking(False)
+        self._sel.register(self._r, selectors.EVENT_READ, None)
+        self._thread = threading.Thread(target=self._run, name="mavlink-rx", daemon=True)
+        self._thread.start()
+
+    def add(self, link: MavLink) -> None:
+        import selectors
+
+        with self._lock:
+            self._sel.register(link._fd, selectors.EVENT_READ, link)
+        self._w.send(b"x")
+
+    def remove(self, link: MavLink) -> None:
+        with self._lock:
+            try:
+                self._sel.unregister(link._fd)
+            except (KeyError, ValueError):
+                pass
+        self._w.send(b"x")
+
+    def _run(self) -> None:
+        while True:
+            try:
+                with self._lock:
+                    pass
+                events = self._sel.select(0.5)
+            except (OSError, ValueError):
+                continue
+            for key, _ in events:
+                if key.data is None:
+                    try:
+                        self._r.recv(4096)
+                    except BlockingIOError:
+                        pass
+                    continue
+                link = key.data
+                if not link._stop.is_set():
+                    link._drain()
 
 
 class LinkPool:

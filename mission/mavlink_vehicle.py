@@ -4,7 +4,8 @@ Telemetry arrives on the link's reader thread and is folded into a snapshot;
 commands are COMMAND_LONG with PX4's / MAVSDK's retry rule (resend every 0.5 s
 until a COMMAND_ACK, IN_PROGRESS extends the wait); velocity setpoints are
 SET_POSITION_TARGET_LOCAL_NED, velocity only (type_mask 0x0DC7, LOCAL_NED),
-resent by a stream thread at ``stream_rate_hz`` from the latest value.
+resent at ``stream_rate_hz`` from the latest value by one stream thread shared by
+every vehicle of the process.
 """
 
 from __future__ import annotations
@@ -143,7 +144,6 @@ class MavlinkVehicle(Vehicle):
         self._stream_on = threading.Event()
         self._closed = threading.Event()
         self.stream_times: collections.deque[float] = collections.deque(maxlen=100000)
-        self._stream_thread: threading.Thread | None = None
         self._capture_seq = 0
         self._boot = time.monotonic()
         link.subscribe(system_id, self._on_message)
@@ -345,38 +345,24 @@ class MavlinkVehicle(Vehicle):
 
     # -- velocity control -----------------------------------------------------------------
 
-    def _stream(self) -> None:
-        period = 1.0 / self.stream_rate_hz
-        next_t = time.monotonic()
-        while self._stream_on.is_set() and not self._closed.is_set():
-            with self._lock:
-                ve, vn = self._setpoint
-            ms = int((time.monotonic() - self._boot) * 1000) & 0xFFFFFFFF
-            self.link.send(self.link.mav.set_position_target_local_ned_encode(
-                ms, self.system_id, AUTOPILOT_COMPONENT, MAV_FRAME_LOCAL_NED, VELOCITY_ONLY,
-                0, 0, 0, float(vn), float(ve), 0.0, 0, 0, 0, 0, 0))
-            self.stream_times.append(time.monotonic())
-            next_t += period
-            delay = next_t - time.monotonic()
-            if delay < -period:  # we fell behind (CPU starved): do not burst, restart the grid
-                next_t = time.monotonic()
-                delay = 0.0
-            if delay > 0:
-                time.sleep(delay)
+    def _send_setpoint(self) -> None:
+        with self._lock:
+            ve, vn = self._setpoint
+        ms = int((time.monotonic() - self._boot) * 1000) & 0xFFFFFFFF
+        self.link.send(self.link.mav.set_position_target_local_ned_encode(
+            ms, self.system_id, AUTOPILOT_COMPONENT, MAV_FRAME_LOCAL_NED, VELOCITY_ONLY,
+            0, 0, 0, float(vn), float(ve), 0.0, 0, 0, 0, 0, 0))
+        self.stream_times.append(time.monotonic())
 
     def _start_stream(self) -> None:
         if self._stream_on.is_set():
             return
         self._stream_on.set()
-        self._stream_thread = threading.Thread(target=self._stream, name=f"setpoints {self._name}", daemon=True)
-        self._stream_thread.start()
+        _Streamer.get(self.stream_rate_hz).add(self)
 
     def _stop_stream(self) -> None:
         self._stream_on.clear()
-        th = self._stream_thread
-        if th is not None and th is not threading.current_thread():
-            th.join(timeout=1.0)
-        self._stream_thread = None
+        _Streamer.get(self.stream_rate_hz).remove(self)
 
     @property
     def streaming(self) -> bool:
@@ -471,3 +457,65 @@ class MavlinkVehicle(Vehicle):
         self._closed.set()
         self._stop_stream()
         self.link.unsubscribe(self.system_id, self._on_message)
+
+
+class _Streamer:
+    """One thread per process (per rate) that resends every streaming vehicle's latest setpoint.
+
+    One thread rather than one per vehicle: fewer threads competing for the GIL
+    and the CPU, so the stream keeps its period on a loaded machine.
+    """
+
+    _instances: dict[float, _Streamer] = {}
+    _guard = threading.Lock()
+
+    @classmethod
+    def get(cls, rate_hz: float) -> _Streamer:
+        with cls._guard:
+            if rate_hz not in cls._instances:
+                cls._instances[rate_hz] = cls(rate_hz)
+            return cls._instances[rate_hz]
+
+    def __init__(self, rate_hz: float) -> None:
+        self.period = 1.0 / rate_hz
+        self._vehicles: list[MavlinkVehicle] = []
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"setpoints {rate_hz:g} Hz", daemon=True)
+        self._thread.start()
+
+    def add(self, v: MavlinkVehicle) -> None:
+        with self._lock:
+            if v not in self._vehicles:
+                self._vehicles.append(v)
+        v._send_setpoint()  # first setpoint now, not one period later
+        self._wake.set()
+
+    def remove(self, v: MavlinkVehicle) -> None:
+        with self._lock:
+            if v in self._vehicles:
+                self._vehicles.remove(v)
+
+    def _run(self) -> None:
+        next_t = time.monotonic()
+        while True:
+            with self._lock:
+                vs = list(self._vehicles)
+            if not vs:
+                self._wake.wait(1.0)
+                self._wake.clear()
+                next_t = time.monotonic()
+                continue
+            for v in vs:
+                if v._stream_on.is_set() and not v._closed.is_set():
+                    try:
+                        v._send_setpoint()
+                    except Exception:  # one vehicle's closed link must not stop the others' streams
+                        log.exception("%s: setpoint not sent", v.name)
+            next_t += self.period
+            delay = next_t - time.monotonic()
+            if delay < -self.period:  # fell behind (CPU starved): restart the grid, do not burst
+                next_t = time.monotonic()
+                delay = 0.0
+            if delay > 0:
+                time.sleep(delay)

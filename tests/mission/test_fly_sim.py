@@ -1,0 +1,131 @@
+"""End-to-end flights against the in-process simulator (sim/): whole missions, faults, SIGINT, agents."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from covphoto import Coverage, GaussianMixture, Region, grid_configuration
+
+sys.path.insert(0, str(Path(__file__).parent))
+from flying import fast_mission, fly_centralised, fly_decentralised  # noqa: E402
+
+from covphoto.cli import main  # noqa: E402
+from mission.fly import sim_layout  # noqa: E402
+
+SQUARE = Region.rectangle(0.0, 0.0, 1.5, 1.5)
+FAST_FLAGS = ["--altitude", "1.0", "--gain", "2", "--max-speed", "1.0", "--timeout", "60"]
+
+
+def grid_H_h(n: int) -> float:
+    cov = Coverage(SQUARE, GaussianMixture.preset("phi1"), radius=0.5)
+    return cov.evaluate(grid_configuration(SQUARE, n)).H_h
+
+
+def fly_cli(capsys, *flags: str) -> tuple[int, dict]:
+    rc = main(["fly", "--json", *flags])
+    out = capsys.readouterr().out
+    return rc, json.loads(out)
+
+
+def assert_all_down(out: dict, expect_dropped: int = 0) -> None:
+    dropped = [n for n, v in out["vehicles"].items() if v["step"] == "dropped"]
+    assert len(dropped) == expect_dropped
+    for name, v in out["vehicles"].items():
+        if name in dropped:
+            continue
+        assert v["step"] == "done", (name, v["events"])
+        assert v["landed"] and not v["armed"], (name, v)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
+def test_nine_vehicles_phi1_whole_mission(capsys, backend):
+    rc, out = fly_cli(capsys, "--sim", "9", "--backend", backend, *FAST_FLAGS)
+    assert rc == 0, out["reason"]
+    assert out["converged"] and out["reason"] == "converged"
+    assert_all_down(out)
+    # coverage beats the uniform grid, in H_h, as evaluated by covphoto
+    assert out["costs"]["H_h"] < grid_H_h(9)
+    final = np.array(out["final"])
+    assert final.shape == (9, 2) and SQUARE.contains(final).all()
+    cov = Coverage(SQUARE, GaussianMixture.preset("phi1"), radius=0.5)
+    assert out["costs"]["H_h"] == pytest.approx(cov.evaluate(final).H_h)
+    # never closer than the configured separation, in flight
+    assert out["min_separation"] >= out["mission"]["min_separation"]
+    # one geotagged image per vehicle, taken where the vehicle held
+    caps = out["captures"]
+    assert len(caps) == 9 and all(c["ok"] and c["file_url"] for c in caps)
+    assert {c["vehicle"] for c in caps} == set(out["vehicles"])
+    names = list(out["vehicles"])
+    for c in caps:
+        p = np.array(final[names.index(c["vehicle"])])
+        assert np.linalg.norm(np.array(c["position"]) - p) < 0.05
+        assert c["relative_alt"] == pytest.approx(1.0, abs=0.15)
+    if backend == "pymavlink":
+        assert out["max_stream_gap_s"] < 0.2
+
+
+@pytest.mark.slow
+def test_killed_vehicle_is_dropped_and_the_rest_converge_and_capture(capsys):
+    rc, out = fly_cli(capsys, "--sim", "6", "--kill", "2@9", *FAST_FLAGS)
+    assert out["vehicles"]["sys3"]["step"] == "dropped"
+    assert "no heartbeat" in out["vehicles"]["sys3"]["error"]
+    assert out["converged"] and rc == 0
+    assert_all_down(out, expect_dropped=1)
+    assert sorted(out["active"]) == ["sys1", "sys2", "sys4", "sys5", "sys6"]
+    assert len(out["captures"]) == 5 and "sys3" not in {c["vehicle"] for c in out["captures"]}
+    assert out["min_separation"] >= out["mission"]["min_separation"]
+    # the five re-covered Q: better than five on the grid
+    assert out["costs"]["H_h"] < grid_H_h(5)
+
+
+@pytest.mark.slow
+def test_sigint_holds_and_lands_everyone():
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "covphoto.cli", "fly", "--sim", "4", "--json", *FAST_FLAGS],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    deadline = time.monotonic() + 60
+    seen = ""
+    while time.monotonic() < deadline:
+        line = proc.stderr.readline()
+        seen += line
+        if "mission: flying" in line:
+            break
+    else:
+        proc.kill()
+        pytest.fail("mission never started flying:\n" + seen)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    out_text, err = proc.communicate(timeout=90)
+    assert proc.returncode == 130, err[-2000:]
+    out = json.loads(out_text)
+    assert out["reason"] == "interrupted" and not out["converged"]
+    assert out["captures"] == []
+    assert_all_down(out)
+    for v in out["vehicles"].values():
+        assert any("holding" in e for e in v["events"])  # held before landing
+
+
+@pytest.mark.slow
+def test_decentralised_agents_match_the_centralised_fleet():
+    cfg = fast_mission(controller="paper")
+    layout = sim_layout(cfg, 4, seed=1)
+    agents = fly_decentralised(cfg, layout)
+    central, _ = fly_centralised(cfg, layout)
+    assert central.converged
+    for k, a in enumerate(agents):
+        assert a.converged and a.landed and a.step == "done", (a.name, a.reason, a.events)
+        assert a.neighbours == sorted(set(range(1, 5)) - {k + 1})  # learnt from the network
+        assert len(a.captures) == 1
+        assert a.min_separation >= cfg.min_separation
+        assert np.linalg.norm(np.array(a.final) - np.array(central.final[a.name])) < 0.05
