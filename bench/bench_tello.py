@@ -11,7 +11,10 @@ anything?  Against the emulator of ``sim.tello`` on loopback, in one process:
    and the largest gap between two ``rc`` of one drone, as the emulator
    received them;
 3. keep-alive while hovering: the longest silence any drone saw (the SDK lands
-   after 15 s).
+   after 15 s);
+4. what ``covphoto sim-tello`` costs: CPU seconds per wall second of the
+   emulator process (state only, then with every drone streaming H.264 at
+   10 fps, 320 x 240), read from /proc.
 
     python bench/bench_tello.py            # N = 3
     python bench/bench_tello.py --drones 6 --quick
@@ -76,6 +79,62 @@ def rc_times(drones, emu) -> list[list[float]]:
 
         d.handle = handle  # type: ignore[method-assign]
     return times
+
+
+def _cpu_s(pid: int) -> float:
+    """utime + stime of a process, seconds (Linux /proc)."""
+    import os
+
+    with open(f"/proc/{pid}/stat") as fh:
+        fields = fh.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def emulator_cpu(n: int, seconds: float) -> tuple[float, float, float]:
+    """CPU/wall of `covphoto sim-tello --drones n`: idle, state streaming, state + video."""
+    import json
+    import subprocess
+    import sys
+
+    link = TelloLink("127.0.0.1", 0, 0, 0)
+    cmd = [
+        sys.executable,
+        "-m",
+        "covphoto.cli",
+        "sim-tello",
+        "--drones",
+        str(n),
+        "--base-port",
+        "0",
+        "--state-port",
+        str(link.state_port),
+        "--video-port",
+        str(link.video_port),
+        "--json",
+    ]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        info = json.loads(proc.stdout.readline())
+        chans = [
+            link.add(d["name"], (d["address"].rsplit(":", 1)[0], int(d["address"].rsplit(":", 1)[1])))
+            for d in info["drones"]
+        ]
+        out = []
+        for step in ("idle", "command", "streamon"):
+            if step != "idle":
+                for c in chans:
+                    c.send(step)
+            time.sleep(1.0)
+            c0, t0 = _cpu_s(proc.pid), time.monotonic()
+            time.sleep(seconds)
+            out.append((_cpu_s(proc.pid) - c0) / (time.monotonic() - t0))
+        video = sum(c.stats["video_bytes"] for c in chans)
+        assert video > 0, "no video arrived"
+        return out[0], out[1], out[2]
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+        link.close()
 
 
 def main() -> None:
@@ -149,6 +208,13 @@ def main() -> None:
     finally:
         emu.stop()
         link.close()
+
+    idle, state, video = emulator_cpu(args.drones, 3.0 if args.quick else 8.0)
+    print(f"\ncovphoto sim-tello --drones {args.drones}: CPU seconds per wall second")
+    print(f"{'':<28}{'CPU/s':>8}{'ratio':>8}")
+    print(f"{'listening (baseline)':<28}{idle:>8.3f}{1.0:>8.2f}")
+    print(f"{'state at 10 Hz':<28}{state:>8.3f}{state / max(idle, 1e-3):>8.2f}")
+    print(f"{'state + H.264 10 fps':<28}{video:>8.3f}{video / max(idle, 1e-3):>8.2f}")
 
 
 if __name__ == "__main__":
