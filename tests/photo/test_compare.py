@@ -14,7 +14,7 @@ from covphoto.cli import main
 def test_compare_phi1_n9_small_images(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "cmp"
     rc = main(["compare", "--density", "phi1", "--agents", "9", "--size", "400", "--steps", "600",
-               "--out", str(out), "--json", "--no-rrd"])
+               "--out", str(out), "--json", "--save", str(tmp_path / "cmp.rrd")])
     assert rc == 0
     res = json.loads(capsys.readouterr().out)
     configs = res["configs"]
@@ -31,6 +31,11 @@ def test_compare_phi1_n9_small_images(tmp_path: Path, capsys: pytest.CaptureFixt
     assert configs["coverage"]["H_h"] < configs["grid"]["H_h"] < configs["random"]["H_h"]
     assert configs["coverage"]["points"] > 0
     assert json.loads((out / "compare.json").read_text())["configs"]["grid"]["points"] == configs["grid"]["points"]
+    from rerun.chunk import RrdReader
+
+    paths = set(RrdReader(str(tmp_path / "cmp.rrd")).store().schema().entity_paths())
+    assert {"/comparison", "/world/region", "/reconstruction/coverage/points"} <= paths
+    assert sum(p.startswith("/world/cameras/grid/") and p.endswith("/image") for p in paths) == 9
 
 
 def test_compare_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -103,3 +103,14 @@ def test_reconstruct_command_bad_input(tmp_path: Path, capsys: pytest.CaptureFix
     assert "IMAGE_DIR" in capsys.readouterr().err
     assert main(["reconstruct", str(tmp_path), "--camera", "1,2", "--no-rrd"]) == 2
     assert "--camera" in capsys.readouterr().err
+
+
+def test_reconstruct_records_the_point_cloud(peak_set: Path, tmp_path: Path) -> None:
+    from rerun.chunk import RrdReader
+
+    rrd = tmp_path / "r.rrd"
+    assert main(["reconstruct", str(peak_set), "--work-dir", str(tmp_path / "w"), "--camera", CAM.colmap_params,
+                 "--save", str(rrd)]) == 0
+    paths = RrdReader(str(rrd)).store().schema().entity_paths()
+    assert f"/reconstruction/{peak_set.name}/points" in paths
+    assert f"/reconstruction/{peak_set.name}/cameras" in paths
