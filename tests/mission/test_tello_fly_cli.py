@@ -1,10 +1,8 @@
 """`covphoto fly --backend tello` end to end: the console script flies three emulated Tellos.
 
-It runs once ``mission.fly`` offers ``--backend tello``, ``mission.backends``
-calls :func:`mission.tello.open_tello_vehicles` and the mission file accepts a
-``[tello]`` table (validated by :func:`mission.tello.validate_tello_options`).
-Until then the same flight is covered through the fleet loop directly
-(``test_tello_mission.py``).
+The mission file is the one ``covphoto sim-tello --mission-out`` writes (its
+``[tello]`` table validated by :func:`mission.tello.validate_tello_options`);
+``mission.backends`` opens the drones through :func:`mission.tello.open_tello_vehicles`.
 """
 
 from __future__ import annotations
@@ -15,7 +13,6 @@ import math
 import pytest
 
 from covphoto.cli import main
-
 from sim.tello import EmulatedTello, TelloEmulator, grid_pads
 from sim.tello_cli import mission_toml
 from sim.tello_video import FloorRenderer
@@ -24,20 +21,7 @@ BOUNDS = (0.0, 0.0, 1.5, 1.5)
 STARTS = [(0.3, 0.3), (1.2, 0.3), (0.75, 1.2)]
 
 
-def _fly_offers_tello() -> bool:
-    import argparse
-
-    import mission.fly
-
-    p = argparse.ArgumentParser()
-    mission.fly.configure(p)
-    return any(a.dest == "backend" and a.choices and "tello" in a.choices for a in p._actions)
-
-
 @pytest.mark.slow
-@pytest.mark.skipif(
-    not _fly_offers_tello(), reason="covphoto fly has no --backend tello yet (hook: mission.tello.open_tello_vehicles)"
-)
 def test_covphoto_fly_backend_tello(tmp_path, capsys) -> None:
     pads = grid_pads(BOUNDS)
     drones = [EmulatedTello(east=e, north=n, pads=pads, index=k) for k, (e, n) in enumerate(STARTS)]
@@ -54,6 +38,8 @@ def test_covphoto_fly_backend_tello(tmp_path, capsys) -> None:
     assert all(v["step"] == "done" and v["landed"] for v in out["vehicles"].values())
     assert [d.landings for d in drones] == [1, 1, 1] and not any(d.auto_landings for d in drones)
     assert len(out["captures"]) == 3 and all(c["ok"] for c in out["captures"])
+    photos = sorted(p.name for p in (tmp_path / "photos").glob("*.png"))
+    assert photos == ["tello1_001.png", "tello2_001.png", "tello3_001.png"]
     final = out["final"]
     d = min(math.dist(final[i], final[j]) for i in range(3) for j in range(i + 1, 3))
     assert d >= 0.18
