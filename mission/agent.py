@@ -292,8 +292,14 @@ def run(args: argparse.Namespace) -> int:
             vehicle.connect(20.0)
             origin = vehicle.state().home
             log.warning("agent: no origin given: using our own home; every agent must be given the same origin")
-        with stop_on_signals(stop):
-            res = run_agent(cfg, coverage, vehicle, table, origin, clock=clock, stop=stop)
+        from mission.compute import RemoteCoverage
+
+        compute = RemoteCoverage(coverage)  # numpy off this process's GIL: the stream stays on time
+        try:
+            with stop_on_signals(stop):
+                res = run_agent(cfg, compute, vehicle, table, origin, clock=clock, stop=stop)
+        finally:
+            compute.close()
         vehicle.close()
     finally:
         link.close()

@@ -144,7 +144,14 @@ def _points(v: Any, name: str) -> np.ndarray:
 
 
 def load_polygon_file(path: Path, name: str) -> np.ndarray:
-    """(m, 2) lon/lat vertices of the first polygon in a GeoJSON or KML file."""
+    """(m, 2) lon/lat vertices of the first polygon in a GeoJSON or KML file (closing vertex dropped)."""
+    ring = _load_polygon_file(path, name)
+    if len(ring) > 3 and np.allclose(ring[0], ring[-1], rtol=0.0, atol=1e-12):
+        ring = ring[:-1]
+    return ring
+
+
+def _load_polygon_file(path: Path, name: str) -> np.ndarray:
     if not path.is_file():
         raise InputError(f"{name}: no such file {path.name!r}")
     text = path.read_text(encoding="utf-8")

@@ -129,3 +129,57 @@ def test_decentralised_agents_match_the_centralised_fleet():
         assert len(a.captures) == 1
         assert a.min_separation >= cfg.min_separation
         assert np.linalg.norm(np.array(a.final) - np.array(central.final[a.name])) < 0.05
+
+
+class SlowController:
+    """The fleet's own controller, with every fifth step stalled for 0.5 s (a slow planner)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.calls = 0
+        self.stalled = 0
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def __call__(self, P):
+        self.calls += 1
+        if self.calls % 5 == 0:
+            self.stalled += 1
+            time.sleep(0.5)
+        return self.inner(P)
+
+
+@pytest.mark.slow
+def test_setpoint_stream_never_pauses_when_the_controller_is_slow():
+    from mission.config import build_coverage
+    from mission.controller import FleetController
+
+    cfg = fast_mission(controller="paper")
+    layout = sim_layout(cfg, 3, seed=2)
+    slow = SlowController(FleetController(build_coverage(cfg), cfg.gain, cfg.max_speed, "paper"))
+    result, fleet = fly_centralised(cfg, layout, controller=slow)
+    assert slow.stalled >= 5
+    assert result.converged and result.max_stream_gap_s < 0.2
+    # the vehicles agree: none ever fell out of OFFBOARD (PX4 would after COM_OF_LOSS_T without setpoints)
+    for v in fleet.vehicles:
+        modes = [m for _, m in v.mode_log]
+        k = modes.index("OFFBOARD")
+        assert modes[k + 1] == "AUTO.LOITER", modes  # left only when told to hold
+
+
+@pytest.mark.slow
+def test_low_battery_sends_that_vehicle_home_and_the_rest_carry_on():
+    cfg = fast_mission()
+    layout = sim_layout(cfg, 4, seed=3)
+    result, fleet = fly_centralised(cfg, layout, sim_kw={"params": {"RTL_RETURN_ALT": 1.5}},
+                                    at=[(8.0, lambda f: f.drain_battery(1, 0.0, level=0.18))])
+    v = result.vehicles["sys2"]
+    assert any(e.startswith("returning") for e in v["events"]), v["events"]
+    assert v["step"] == "done" and v["landed"] and not v["armed"]
+    assert "AUTO.RTL" in [m for _, m in fleet.vehicles[1].mode_log]
+    # it landed where it took off
+    assert np.linalg.norm(np.array(v["position"]) - layout[1]) < 0.1
+    assert result.converged and sorted(result.active) == ["sys1", "sys3", "sys4"]
+    assert len(result.captures) == 3
+    assert all(s["landed"] for s in result.vehicles.values())
