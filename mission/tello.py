@@ -885,9 +885,16 @@ def open_tello_vehicles(
     Same contract as the MAVLink backends: the vehicles of ``cfg.vehicles`` and
     a function that closes them and their shared link.  Tello options come
     from the mission file's ``[tello]`` table (``cfg.extra["tello"]``, see
-    :func:`make_tello_fleet`).
+    :func:`make_tello_fleet`).  Photos go to ``tello.capture_dir``, by default
+    ``runs/tello-<UTC time>/`` (``<name>_<index>.png`` plus a ``.json`` pose).
     """
     opts = dict((getattr(cfg, "extra", None) or {}).get("tello", {}))
+    if not (capture_dir or opts.get("capture_dir")):
+        # photos are the point of the flight: by default beside the recordings, one folder per run
+        import datetime as _dt
+
+        stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        capture_dir = Path("runs") / f"tello-{stamp}"
     fleet = make_tello_fleet(
         cfg.vehicles,
         opts,
