@@ -21,6 +21,7 @@ Three measurements:
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -115,7 +116,9 @@ def main() -> None:
     n = args.agents
     with tempfile.TemporaryDirectory() as tmp:
         tmpd = Path(tmp)
-        print(f"n = {n} vehicles, {seconds:g} s per run, recording to a .rrd file, runs interleaved off/on\n")
+        load = os.getloadavg()[0]
+        print(f"n = {n} vehicles, {seconds:g} s per run, recording to a .rrd file, runs interleaved off/on; "
+              f"machine load {load:.1f} on {os.cpu_count()} cores\n")
         offs, ons = [], []
         for _ in range(args.repeat):
             offs.append(free_run(cov, n, False, seconds, True, tmpd / "off.rrd")[0])
