@@ -10,7 +10,7 @@ A complete example lives in ``mission/examples/mission.toml``.  Sections:
 ``[coverage]``     ``radius`` directly, or ``fov_deg`` (with the mission altitude);
                    ``gain``, ``controller`` ("refined": paper controller then an H_h
                    refinement; "paper": the paper's controller only),
-                   ``refine_softness``, ``refine_speed``
+                   ``refine_softness``, ``refine_speed``, ``refine_decay_s``
 ``[safety]``       ``max_speed``, ``min_separation``, ``margin``, ``barrier_rate`` (1/s: how
                    fast a pair may use up its separation slack; keep it well below
                    1 / (velocity lag) so real vehicles do not overshoot)
@@ -78,6 +78,7 @@ class MissionConfig:
     controller: str = "refined"
     refine_softness: float = 0.05
     refine_speed: float = 0.2
+    refine_decay_s: float = 3.0
     speed_threshold: float = 0.02
     hold_s: float = 2.0
     converge_timeout_s: float = 120.0
@@ -317,7 +318,8 @@ def parse_mission(doc: dict, base_dir: Path | None = None, source: str = "<missi
     _build_density(density, "density")
 
     cv = _table(doc, "coverage")
-    _check_unknown(cv, {"radius", "fov_deg", "gain", "controller", "refine_softness", "refine_speed"},
+    _check_unknown(cv, {"radius", "fov_deg", "gain", "controller", "refine_softness", "refine_speed",
+                       "refine_decay_s"},
                    "coverage")
     controller = cv.get("controller", "refined")
     if controller not in ("paper", "refined"):
@@ -387,6 +389,7 @@ def parse_mission(doc: dict, base_dir: Path | None = None, source: str = "<missi
         controller=controller,
         refine_softness=_num(cv, "refine_softness", "coverage", 0.05, lo=0.0, lo_open=True),
         refine_speed=_num(cv, "refine_speed", "coverage", 0.2, lo=0.0, lo_open=True),
+        refine_decay_s=_num(cv, "refine_decay_s", "coverage", 3.0, lo=0.0, lo_open=True),
         max_speed=_num(s, "max_speed", "safety", 0.5, lo=0.0, lo_open=True),
         min_separation=_num(s, "min_separation", "safety", 0.15, lo=0.0),
         margin=_num(s, "margin", "safety", 0.05, lo=0.0),

@@ -6,9 +6,13 @@ near-coincident pairs H_g descent wants, and what it settles on can be worse in
 H_h than the uniform grid.  Stage 2 ("refined", the default) therefore descends
 H_h itself: the gradient of H_h with the field-of-view step smoothed over
 ``softness`` metres (:meth:`covphoto.Coverage.smoothed_h_gradient`), as a
-gradient flow ``u = -kappa grad`` whose gain ``kappa`` is fixed when the stage
-starts so that the fastest agent starts at ``speed`` m/s; speeds then fall to
-zero as the flow converges.  Both stages go through the same safety filter.
+gradient flow ``u = -kappa grad`` whose gain ``kappa`` is set when the stage
+starts so that the fastest agent starts at ``speed`` m/s, then decays as
+``exp(-t / decay_s)``: the flow on the smoothed cost chatters where cells
+change partners (seen with 5 agents on phi1: speeds kept oscillating between
+0.06 and 0.4 m/s for 50 s), and the decay makes the stage end in a few
+``decay_s`` whatever the landscape.  Both stages go through the same safety
+filter.
 
 The fleet loop decides when a stage has converged (speeds below a threshold for
 a hold time) and calls :meth:`FleetController.advance`.
@@ -38,10 +42,14 @@ class FleetController:
         Smoothing width of the refinement stage (m).
     speed : float
         Initial fastest speed of the refinement flow (m/s).
+    decay_s : float
+        Time constant of the refinement gain's decay (s).
+    rate_hz : float
+        Calls per second (the fleet loop rate): the decay is counted in calls.
     """
 
     def __init__(self, coverage: Any, gain: float, max_speed: float, kind: str = "refined",
-                 softness: float = 0.05, speed: float = 0.2) -> None:
+                 softness: float = 0.05, speed: float = 0.2, decay_s: float = 3.0, rate_hz: float = 20.0) -> None:
         if kind not in CONTROLLERS:
             raise ValueError(f"controller must be one of {CONTROLLERS}, got {kind!r}")
         self.coverage = coverage
@@ -52,6 +60,7 @@ class FleetController:
         self.speed = min(speed, max_speed)
         self.stage = 1
         self._kappa: float | None = None
+        self._decay = float(np.exp(-1.0 / (decay_s * rate_hz)))
 
     @property
     def stages(self) -> int:
@@ -78,5 +87,6 @@ class FleetController:
             gmax = float(np.linalg.norm(G, axis=1).max())
             self._kappa = self.speed / gmax if gmax > 0 else 0.0
         U = -self._kappa * G
+        self._kappa *= self._decay
         s = np.linalg.norm(U, axis=1, keepdims=True)
         return np.where(s > self.max_speed, U * (self.max_speed / np.maximum(s, 1e-300)), U)

@@ -146,7 +146,8 @@ class Fleet:
         self.timeouts = timeouts or Timeouts(takeoff=config.step_timeout_s + 10, offboard=config.step_timeout_s / 2)
         self.runners = [Runner(v, config.altitude_of(k), self.timeouts, self.clock) for k, v in enumerate(vehicles)]
         self.controller = controller or FleetController(
-            compute, config.gain, config.max_speed, config.controller, config.refine_softness, config.refine_speed)
+            compute, config.gain, config.max_speed, config.controller, config.refine_softness, config.refine_speed,
+            config.refine_decay_s, config.rate_hz)
         self.on_cycle = on_cycle
         self.min_separation = float("inf")
         self._busy: dict[str, threading.Thread] = {}

@@ -70,8 +70,14 @@ def test_nine_vehicles_phi1_whole_mission(capsys, backend):
         p = np.array(final[names.index(c["vehicle"])])
         assert np.linalg.norm(np.array(c["position"]) - p) < 0.05
         assert c["relative_alt"] == pytest.approx(1.0, abs=0.15)
+    # PX4 never fell out of OFFBOARD on its own (it would after COM_OF_LOSS_T = 1 s without setpoints)
+    for v in out["vehicles"].values():
+        assert not any("left velocity control" in e for e in v["events"]), v["events"]
     if backend == "pymavlink":
-        assert out["max_stream_gap_s"] < 0.2
+        # measured at the sender; the strict 0.2 s bound under a stalled controller is asserted in
+        # test_setpoint_stream_never_pauses_when_the_controller_is_slow (3 vehicles); here nine vehicles and
+        # the simulator share one process on a loaded 2-core machine
+        assert out["max_stream_gap_s"] < 0.5
 
 
 @pytest.mark.slow
@@ -79,7 +85,7 @@ def test_killed_vehicle_is_dropped_and_the_rest_converge_and_capture(capsys):
     rc, out = fly_cli(capsys, "--sim", "6", "--kill", "2@9", *FAST_FLAGS)
     assert out["vehicles"]["sys3"]["step"] == "dropped"
     assert "no heartbeat" in out["vehicles"]["sys3"]["error"]
-    assert out["converged"] and rc == 0
+    assert out["converged"] and out["reason"] == "converged" and rc == 0
     assert_all_down(out, expect_dropped=1)
     assert sorted(out["active"]) == ["sys1", "sys2", "sys4", "sys5", "sys6"]
     assert len(out["captures"]) == 5 and "sys3" not in {c["vehicle"] for c in out["captures"]}
