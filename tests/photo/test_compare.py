@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from covphoto.cli import main
@@ -43,3 +44,23 @@ def test_compare_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     assert "--agents" in capsys.readouterr().err
     assert main(["compare", "--density", "phi9", "--out", str(tmp_path), "--no-rrd"]) == 2
     assert main(["compare", "--size", "10", "--out", str(tmp_path), "--no-rrd"]) == 2
+
+
+@pytest.mark.slow
+def test_compare_fly_captures_through_the_simulated_fleet(tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                                                          ) -> None:
+    out = tmp_path / "fly"
+    rc = main(["compare", "--density", "phi1", "--agents", "4", "--size", "200", "--steps", "300",
+               "--controller", "paper", "--fly", "--out", str(out), "--json", "--no-rrd"])
+    assert rc == 0
+    configs = json.loads(capsys.readouterr().out)["configs"]
+    for name, c in configs.items():
+        assert c["flight"]["captures"] == 4, (name, c["flight"])
+        assert c["registered"] + c["discarded"] == 4
+        assert len(c["planned_positions"]) == 4 and len(c["positions"]) == 4
+        assert len(list(Path(c["image_dir"]).glob("*.png"))) == 4
+        # the vehicles flew to (near) the planned configuration; the separation filter may move them a little
+        planned = np.array(c["planned_positions"])
+        flown = np.array(c["positions"])
+        gaps = np.linalg.norm(planned[:, None] - flown[None], axis=2).min(axis=1)
+        assert gaps.max() < 0.25, (name, gaps)
