@@ -183,8 +183,9 @@ class Camera:
         de_t, dn_t = de * inv, dn * inv
 
         def below(s: np.ndarray) -> np.ndarray:
-            z = cv2.remap(h, (x0 + s * de_t).astype(np.float32), (y0 + s * dn_t).astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                          borderValue=0)
+            mx = (x0 + s * de_t).astype(np.float32)
+            my = (y0 + s * dn_t).astype(np.float32)
+            z = cv2.remap(h, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
             return (alt - s) <= z.reshape(s.shape)
 
         found = np.zeros(s_lo.shape, bool)
