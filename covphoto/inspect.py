@@ -190,7 +190,7 @@ def read(path: str | os.PathLike[str], *, skip: tuple[str, ...] = ("/reconstruct
             reader = RrdReader(path)
         if any("footer" in str(w.message) for w in caught):
             complete = False
-            notes.append("recording has no footer (the process was killed or is still writing)")
+            notes.append("recording has no footer (the process was killed, is still writing, or it was streamed)")
         try:
             chunks = reader.stream().to_chunks()
             entries = reader.recordings()

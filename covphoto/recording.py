@@ -233,8 +233,10 @@ def open(  # noqa: A001  # module-level verb, as in ``recording.open(args, ...)`
     path: Path | None = None
     serve_url: str | None = None
     if get("stdout"):
-        # rerun's stdout sink replaces all others, so no file is written.
+        # rerun's stdout sink replaces all others, so no file is written; the recording owns
+        # standard output, so the command's own text goes to stderr from here on.
         stream.stdout(default_blueprint=bp)
+        sys.stdout = sys.stderr
     else:
         sinks: list[Any] = []
         if not get("no_rrd"):

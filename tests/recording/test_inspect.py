@@ -164,3 +164,15 @@ def test_not_a_recording(tmp_path, capsys):
     assert status == 2 and "not a rerun recording" in err
     status, _, err = _run(capsys, ["inspect", str(tmp_path / "missing.rrd")])
     assert status == 2 and "no such file" in err
+
+
+def test_stdout_recording_pipes_and_keeps_the_text_off_it(tmp_path):
+    """``--stdout``: the recording owns standard output; the plan's table goes to stderr."""
+    proc = subprocess.run([sys.executable, "-m", "covphoto.cli", "plan", "--steps", "5", "--resolution", "60",
+                           "--stdout"], capture_output=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout[:4] == b"RRF2" and b"agents, r =" in proc.stderr
+    rrd = tmp_path / "piped.rrd"
+    rrd.write_bytes(proc.stdout)
+    s = inspect.summarize(inspect.read(rrd))
+    assert s["command"] == "covphoto plan" and s["steps"] == 5 and s["agents"] == 9
