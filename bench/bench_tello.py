@@ -13,8 +13,9 @@ anything?  Against the emulator of ``sim.tello`` on loopback, in one process:
 3. keep-alive while hovering: the longest silence any drone saw (the SDK lands
    after 15 s);
 4. what ``covphoto sim-tello`` costs: CPU seconds per wall second of the
-   emulator process (state only, then with every drone streaming H.264 at
-   10 fps, 320 x 240), read from /proc.
+   emulator process (state only, then with every drone streaming H.264 of its
+   downward camera over the synthetic world, the defaults: 5 fps, 320 x 240),
+   read from /proc.
 
     python bench/bench_tello.py            # N = 3
     python bench/bench_tello.py --drones 6 --quick
@@ -120,8 +121,8 @@ def emulator_cpu(n: int, seconds: float) -> tuple[float, float, float]:
             for d in info["drones"]
         ]
         out = []
-        for step in ("idle", "command", "streamon"):
-            if step != "idle":
+        for steps in ((), ("command",), ("downvision 1", "streamon")):
+            for step in steps:
                 for c in chans:
                     c.send(step)
             time.sleep(1.0)
@@ -214,7 +215,7 @@ def main() -> None:
     print(f"{'':<28}{'CPU/s':>8}{'ratio':>8}")
     print(f"{'listening (baseline)':<28}{idle:>8.3f}{1.0:>8.2f}")
     print(f"{'state at 10 Hz':<28}{state:>8.3f}{state / max(idle, 1e-3):>8.2f}")
-    print(f"{'state + H.264 10 fps':<28}{video:>8.3f}{video / max(idle, 1e-3):>8.2f}")
+    print(f"{'state + H.264, world camera':<28}{video:>8.3f}{video / max(idle, 1e-3):>8.2f}")
 
 
 if __name__ == "__main__":

@@ -585,6 +585,7 @@ class TelloEmulator:
             d.last_command = self.clock()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
+        self._frame_errors = 0
 
     @property
     def addresses(self) -> list[tuple[str, int]]:
@@ -697,7 +698,12 @@ class TelloEmulator:
                 if next_frame < now:
                     next_frame = now + 1.0 / self.fps
                 for i, pos, heading, down in views:
-                    self._send_frame(i, pos, heading, down)
+                    try:
+                        self._send_frame(i, pos, heading, down)
+                    except Exception:  # a camera fault must not stop the flight model
+                        if not self._frame_errors:
+                            log.exception("tello %d: camera frame failed (further failures counted)", i)
+                        self._frame_errors += 1
             next_tick += dt
             pause = next_tick - self.clock()
             if pause > 0:

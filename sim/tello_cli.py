@@ -7,7 +7,8 @@
 Each drone answers the Tello SDK 2.0 text protocol on its own UDP port, streams
 its state at 10 Hz to the commanding host's ``--state-port`` (8890) and, after
 ``streamon``, H.264 video of its downward camera to ``--video-port`` (11111).
-Mission pads lie on a grid over the region.  ``--json`` prints one object
+Mission pads lie on a grid over the region; the camera sees the synthetic
+world of ``sim.world`` (``--camera floor`` for a cheaper textured floor).  ``--json`` prints one object
 (drone addresses, start positions, pads) once the drones listen.
 """
 
@@ -43,12 +44,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pads", default="2x2", help="mission-pad grid NXxNY over the region (default 2x2)")
     parser.add_argument(
         "--camera",
-        choices=("floor", "world", "none"),
-        default="floor",
-        help="video view: a textured floor (cheap), the synthetic world of phi1, or no video",
+        choices=("world", "floor", "none"),
+        default="world",
+        help="video view: the synthetic world of --density (default), a cheap textured floor, or no video",
     )
+    parser.add_argument("--density", default="phi1", help="density preset the world follows (phi1, phi2)")
     parser.add_argument("--size", default="320x240", help="video frame size WxH (default 320x240)")
-    parser.add_argument("--fps", type=int, default=10, help="video frame rate (default 10)")
+    parser.add_argument("--fps", type=int, default=5, help="video frame rate (default 5)")
     parser.add_argument(
         "--battery-drain", type=float, default=0.12, help="percent per second in the air (default 0.12)"
     )
@@ -101,7 +103,9 @@ def start_positions(bounds: tuple[float, float, float, float], n: int, seed: int
     raise InputError(f"--drones {n}: cannot place {n} drones {gap} m apart in the region")
 
 
-def mission_toml(bounds, addresses, starts, pads, state_port: int, video_port: int, altitude: float = 1.0) -> str:
+def mission_toml(
+    bounds, addresses, starts, pads, state_port: int, video_port: int, altitude: float = 1.0, density: str = "phi1"
+) -> str:
     """A mission file for ``covphoto fly`` that flies the emulated drones (backend tello)."""
     xmin, ymin, xmax, ymax = bounds
     lines = [
@@ -114,7 +118,7 @@ def mission_toml(bounds, addresses, starts, pads, state_port: int, video_port: i
         f"vertices = [[{xmin}, {ymin}], [{xmax}, {ymin}], [{xmax}, {ymax}], [{xmin}, {ymax}]]",
         "",
         "[density]",
-        'preset = "phi1"',
+        f'preset = "{density}"',
         "",
         "[coverage]",
         "radius = 0.5",
@@ -160,6 +164,12 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"--{flag.replace('_', '-')} must be in [0, 1)")
     if args.base_port and not 1 <= args.base_port <= 65535 - args.drones:
         raise InputError("--base-port out of range")
+    from covphoto import GaussianMixture
+
+    try:
+        phi = GaussianMixture.preset(args.density)
+    except (KeyError, ValueError):
+        raise InputError(f"--density {args.density!r}: expected a preset name (phi1, phi2)") from None
     pads = grid_pads(bounds, nx, ny)
     starts = start_positions(bounds, args.drones, args.seed)
     drones = [
@@ -179,9 +189,7 @@ def run(args: argparse.Namespace) -> int:
             bounds, size=size, pads=[(p.id, p.east, p.north, p.heading) for p in pads], seed=args.seed
         )
     elif args.camera == "world":
-        from covphoto import GaussianMixture
-
-        renderer = world_renderer(GaussianMixture.preset("phi1"), bounds, size=size, seed=args.seed)
+        renderer = world_renderer(phi, bounds, size=size, seed=args.seed)
     addresses = [(args.host, args.base_port + k if args.base_port else 0) for k in range(args.drones)]
     try:
         emu = TelloEmulator(
@@ -214,7 +222,11 @@ def run(args: argparse.Namespace) -> int:
         }
         if args.mission_out:
             with open(args.mission_out, "w", encoding="utf-8") as fh:
-                fh.write(mission_toml(bounds, emu.addresses, starts, pads, args.state_port, args.video_port))
+                fh.write(
+                    mission_toml(
+                        bounds, emu.addresses, starts, pads, args.state_port, args.video_port, density=args.density
+                    )
+                )
             info["mission"] = args.mission_out
         if args.json:
             print(json.dumps(info), flush=True)

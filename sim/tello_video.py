@@ -188,7 +188,9 @@ def world_renderer(
     world = generate_world(phi, bounds, seed=seed)
     render = make_renderer(world, Camera(width=size[0], height=size[1], altitude=altitude, radius=radius))
 
+    lowest = world.max_height + 0.02  # the world camera looks down from above its tallest object
+
     def view(east: float, north: float, alt: float, heading: float) -> np.ndarray:
-        return render(east, north, alt, math.pi / 2 - heading)
+        return render(east, north, max(alt, lowest), math.pi / 2 - heading)
 
     return view

@@ -189,3 +189,27 @@ def test_emergency_stops_the_motors() -> None:
     d, t = airborne()
     assert d.handle("emergency", t) == "ok"
     assert not d.flying and d.altitude == 0.0 and d.emergencies == 1 and d.landings == 0
+
+
+def test_a_failing_camera_does_not_stop_the_flight_model() -> None:
+    from mission.tello_link import TelloLink
+    from sim.tello import TelloEmulator
+
+    def broken(east: float, north: float, alt: float, heading: float) -> np.ndarray:
+        raise ValueError("no view")
+
+    link = TelloLink("127.0.0.1", 0, 0, 0)
+    d = EmulatedTello()
+    with TelloEmulator(
+        [d], [("127.0.0.1", 0)], state_port=link.state_port, video_port=link.video_port, renderer=broken, fps=10
+    ) as emu:
+        ch = link.add("t", emu.addresses[0])
+        for cmd in ("command", "downvision 1", "streamon"):
+            assert ch.send(cmd) == "ok"
+        assert ch.send("takeoff", timeout=10, retries=0) == "ok"
+        n = ch.stats["states"]
+        import time
+
+        time.sleep(0.5)
+        assert ch.stats["states"] >= n + 3 and emu._frame_errors > 0
+    link.close()

@@ -69,7 +69,7 @@ def test_sim_tello_serves_drones_and_stops_on_sigint(tmp_path) -> None:
 
 
 def test_sim_tello_rejects_bad_input() -> None:
-    for argv in (["--drones", "0"], ["--region", "0,0,1"], ["--pads", "2by2"], ["--drop-reply", "1.5"]):
+    for argv in (["--drones", "0"], ["--region", "0,0,1"], ["--pads", "2by2"], ["--drop-reply", "1.5"], ["--density", "phi9"]):
         p = subprocess.run(CMD + argv + ["--duration", "0"], capture_output=True, text=True, timeout=30)
         assert p.returncode == 2, argv
         lines = p.stderr.strip().splitlines()
