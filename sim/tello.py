@@ -656,7 +656,11 @@ class TelloEmulator:
                 with self._lock:
                     if text.strip().lower() == "command":
                         self._client[i] = src[0]
-                    reply = d.handle(text, self.clock())
+                    try:
+                        reply = d.handle(text, self.clock())
+                    except Exception:  # an interpreter bug must not silence the drone
+                        log.exception("tello %d: command %r failed", i, text)
+                        reply = "error"
                     if reply is None and d.motion is not None and d.motion.command and self._pending_reply[i] is None:
                         self._pending_reply[i] = src
                 if reply is not None:
