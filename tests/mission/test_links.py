@@ -1,0 +1,110 @@
+"""Links: several vehicles on one link told apart by system id; MAVLink 2 signing; the heartbeat watchdog."""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from flying import fast_mission  # noqa: E402
+
+import sim  # noqa: E402
+from mission.clock import MonotonicClock  # noqa: E402
+from mission.config import VehicleConfig, build_coverage  # noqa: E402
+from mission.fleet import Fleet  # noqa: E402
+from mission.link import MavLink  # noqa: E402
+from mission.mavlink_vehicle import MavlinkVehicle  # noqa: E402
+from mission.vehicle import GeoPoint, VehicleTimeout  # noqa: E402
+
+LAYOUT = np.array([[0.3, 0.3], [1.2, 0.4], [0.7, 1.2]])
+
+
+@pytest.mark.slow
+def test_three_vehicles_share_one_link_and_fly_a_mission():
+    cfg = fast_mission(controller="paper")
+    port = sim.free_udp_ports(1)[0]
+    fleet = sim.SimFleet(3, layout=LAYOUT, gcs_port=False)
+    router = sim.Router.for_fleet(fleet, [("127.0.0.1", port)])
+    with router, fleet:
+        url = f"udpin://127.0.0.1:{port}"
+        vcs = tuple(VehicleConfig(url, e.sysid) for e in fleet.endpoints)  # one URL for all three
+        cfg = cfg.with_overrides(vehicles=vcs, origin=GeoPoint(*fleet.home))
+        from mission.backends import open_vehicles
+
+        clock = MonotonicClock()
+        vehicles, close = open_vehicles(cfg, clock)
+        try:
+            assert len({id(v.link) for v in vehicles}) == 1  # one connection
+            result = Fleet(vehicles, cfg, build_coverage(cfg), clock=clock).run()
+        finally:
+            close()
+    assert result.converged and len(result.captures) == 3
+    assert {c.vehicle for c in result.captures} == {"sys1", "sys2", "sys3"}
+    for v in result.vehicles.values():
+        assert v["step"] == "done" and v["landed"] and not v["armed"]
+    # each vehicle was flown on its own telemetry: distinct, separated final positions, each landed where it held
+    final = np.array([result.final[n] for n in ("sys1", "sys2", "sys3")])
+    assert result.min_separation >= cfg.min_separation
+    for name, p in zip(("sys1", "sys2", "sys3"), final):
+        assert np.linalg.norm(np.array(result.vehicles[name]["position"]) - p) < 0.1
+
+
+def test_signing_key_is_required_by_a_signed_vehicle():
+    key = os.urandom(32)
+    with sim.SimFleet(1, layout=LAYOUT[:1], gcs_port=False, signing_key=key) as fleet:
+        e = fleet.endpoints[0]
+        clock = MonotonicClock()
+        unsigned = MavLink(f"udpin://127.0.0.1:{e.client_port}")
+        v = MavlinkVehicle(unsigned, e.sysid, origin=GeoPoint(*fleet.home), clock=clock)
+        try:
+            v.connect(10.0)  # telemetry is heard either way
+            with pytest.raises(VehicleTimeout):
+                v.arm(3.0)  # but an unsigned command is dropped by the vehicle
+            assert not v.state().armed
+        finally:
+            v.close()
+            unsigned.close()
+        signed = MavLink(f"udpin://127.0.0.1:{e.client_port}", signing_key=key)
+        v = MavlinkVehicle(signed, e.sysid, origin=GeoPoint(*fleet.home), clock=clock)
+        try:
+            v.connect(10.0)
+            v.arm(5.0)
+            assert v.state().armed
+            v.disarm(3.0)
+        finally:
+            v.close()
+            signed.close()
+
+
+def test_heartbeat_watchdog_and_region_frame_position():
+    with sim.SimFleet(2, layout=LAYOUT[:2], gcs_port=False) as fleet:
+        clock = MonotonicClock()
+        links = [MavLink(f"udpin://127.0.0.1:{e.client_port}") for e in fleet.endpoints]
+        vs = [MavlinkVehicle(lk, e.sysid, origin=GeoPoint(*fleet.home), clock=clock)
+              for lk, e in zip(links, fleet.endpoints)]
+        try:
+            for v in vs:
+                v.connect(10.0)
+            for v, p in zip(vs, LAYOUT[:2]):
+                s = v.state()
+                assert s.connected and s.landed and not s.armed
+                # local NED + HOME_POSITION (1e-7 degree steps) -> region frame within a centimetre
+                assert np.linalg.norm(s.position - p) < 0.01
+                assert abs(s.altitude) < 0.05
+            fleet.kill(1)
+            t0 = time.monotonic()
+            while vs[1].state().connected and time.monotonic() - t0 < 6:
+                time.sleep(0.1)
+            assert not vs[1].state().connected and vs[1].state().heartbeat_age > 3.0
+            assert 2.9 < time.monotonic() - t0 < 4.5
+            assert vs[0].state().connected
+        finally:
+            for v in vs:
+                v.close()
+            for lk in links:
+                lk.close()
