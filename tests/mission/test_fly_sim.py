@@ -189,3 +189,26 @@ def test_low_battery_sends_that_vehicle_home_and_the_rest_carry_on():
     assert result.converged and sorted(result.active) == ["sys1", "sys3", "sys4"]
     assert len(result.captures) == 3
     assert all(s["landed"] for s in result.vehicles.values())
+
+
+@pytest.mark.slow
+def test_covphoto_agent_processes_fly_their_own_vehicles():
+    import sim
+
+    ports = sim.free_udp_ports(2)
+    fleet = sim.SimFleet(2, layout=np.array([[0.4, 0.5], [1.1, 1.0]]), gcs_port=False)
+    router = sim.Router.for_fleet(fleet, [("127.0.0.1", p) for p in ports])
+    with router, fleet:
+        origin = ",".join(str(x) for x in fleet.home)
+        procs = [subprocess.Popen(
+            [sys.executable, "-m", "covphoto.cli", "agent", "--connect", f"udpin://127.0.0.1:{p}",
+             "--system-id", str(e.sysid), "--origin", origin, "--json", *FAST_FLAGS],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for p, e in zip(ports, fleet.endpoints)]
+        outs = [p.communicate(timeout=120) for p in procs]
+    for p, (out, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-2000:]
+    res = [json.loads(o) for o, _ in outs]
+    assert [r["neighbours"] for r in res] == [[2], [1]]
+    for r in res:
+        assert r["converged"] and r["landed"] and r["step"] == "done" and len(r["captures"]) == 1
+        assert r["min_separation"] >= 0.15
