@@ -15,6 +15,7 @@ Run: ``python bench/bench_render.py [--images 20] [--baseline-images 2] [--size 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -74,23 +75,28 @@ def main() -> None:
     yaws = np.linspace(0.0, 2.0, args.images)
     cam.render(world, *P[0])  # builds the cached dilation and pyramid, as the first capture of a flight would
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     fast = [cam.render(world, e, n, 1.0, y) for (e, n), y in zip(P, yaws)]
     t_fast = (time.perf_counter() - t0) / args.images
+    c_fast = (time.process_time() - c0) / args.images
 
     nb = max(1, min(args.baseline_images, args.images))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     base = [baseline_render(cam, world, e, n, 1.0, y) for (e, n), y in zip(P[:nb], yaws[:nb])]
     t_base = (time.perf_counter() - t0) / nb
+    c_base = (time.process_time() - c0) / nb
     diff = np.mean([np.abs(a.astype(int) - b.astype(int)).mean() for a, b in zip(fast[:nb], base)])
     close = np.mean([(np.abs(a.astype(int) - b.astype(int)).max(axis=2) <= 8).mean() for a, b in zip(fast, base)])
 
     print(f"world: {len(world.objects)} objects, {world.height.shape[1]} x {world.height.shape[0]} texels, "
           f"generated in {t_world:.2f} s")
-    print(f"{'renderer':<44} {'s / image':>10} {f'{args.images}-image set (s)':>20}")
-    print(f"{'baseline (60+8 steps, 2x SS, map_coordinates)':<44} {t_base:>10.3f} {t_base * args.images:>20.1f}")
-    print(f"{'sim.camera (masked march 24+6, remap)':<44} {t_fast:>10.3f} {t_fast * args.images:>20.1f}")
-    print(f"speed-up: {t_base / t_fast:.1f}x;  mean |difference| {diff:.2f} levels of 255, "
+    print(f"{'renderer':<44} {'s / image':>10} {'CPU s / image':>14} {f'{args.images}-image set (s)':>20}")
+    print(f"{'baseline (60+8 steps, 2x SS, map_coordinates)':<44} {t_base:>10.3f} {c_base:>14.3f} "
+          f"{t_base * args.images:>20.1f}")
+    print(f"{'sim.camera (masked march 24+6, remap)':<44} {t_fast:>10.3f} {c_fast:>14.3f} "
+          f"{t_fast * args.images:>20.1f}")
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    print(f"speed-up: {t_base / t_fast:.1f}x wall, {c_base / c_fast:.1f}x CPU;  mean |difference| {diff:.2f} levels of 255, "
           f"{100 * close:.1f} % of pixels within 8 levels (over {nb} image(s))")
 
 

@@ -40,6 +40,7 @@ vignetting and seeded sensor noise.
 
 from __future__ import annotations
 
+import functools
 import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -208,14 +209,20 @@ class Camera:
                ) -> np.ndarray:
         """Lens blur, vignetting and sensor noise: what makes a render look like a photo."""
         img = cv2.GaussianBlur(img, (0, 0), 0.6)
-        yy, xx = np.mgrid[0:self.height, 0:self.width].astype(np.float32)
-        cx, cy = self.principal_point
-        rho2 = ((xx + 0.5 - cx) ** 2 + (yy + 0.5 - cy) ** 2) / (cx**2 + cy**2)
-        img = img * (1.0 - 0.18 * rho2)[..., None]
+        img = img * _vignette(self.width, self.height)[..., None]
         key = np.asarray([east, north, alt, yaw], np.float64).tobytes() + int(seed).to_bytes(8, "little", signed=True)
         rng = np.random.default_rng(zlib.crc32(key))
         out = img * 255.0 + rng.normal(0.0, self.noise, img.shape).astype(np.float32)
         return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+
+
+@functools.lru_cache(maxsize=8)
+def _vignette(width: int, height: int) -> np.ndarray:
+    """Gain (H, W) float32: 1 at the centre, 0.82 in the corners (a cheap lens falls off like this)."""
+    yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
+    cx, cy = 0.5 * width, 0.5 * height
+    rho2 = ((xx + 0.5 - cx) ** 2 + (yy + 0.5 - cy) ** 2) / (cx**2 + cy**2)
+    return 1.0 - 0.18 * rho2
 
 
 def make_renderer(world: World, camera: Camera | None = None) -> Renderer:
