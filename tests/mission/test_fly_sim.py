@@ -212,3 +212,20 @@ def test_covphoto_agent_processes_fly_their_own_vehicles():
     for r in res:
         assert r["converged"] and r["landed"] and r["step"] == "done" and len(r["captures"]) == 1
         assert r["min_separation"] >= 0.15
+
+
+@pytest.mark.slow
+def test_vehicle_that_leaves_offboard_is_put_back_once_then_held_and_landed():
+    cfg = fast_mission()
+    layout = sim_layout(cfg, 3, seed=4)
+    # a 1.6 s link cut: PX4 leaves OFFBOARD after COM_OF_LOSS_T = 1 s, the heartbeat gap stays under 3 s
+    cut = (lambda f: f.cut_link(0, 1.6))
+    result, fleet = fly_centralised(cfg, layout, at=[(8.0, cut), (14.0, cut)])
+    ev = result.vehicles["sys1"]["events"]
+    assert any("switching back once" in e for e in ev), ev
+    assert any("under velocity control again" in e for e in ev), ev
+    assert any("left velocity control again: holding, then landing" in e for e in ev), ev
+    assert result.vehicles["sys1"]["step"] == "done" and result.vehicles["sys1"]["landed"]
+    modes = [m for _, m in fleet.vehicles[0].mode_log]
+    assert modes.count("OFFBOARD") == 2 and "AUTO.LAND" in modes
+    assert all(v["landed"] for v in result.vehicles.values())
