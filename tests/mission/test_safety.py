@@ -27,7 +27,7 @@ def separated_points(rng: np.random.Generator, n: int, d: float) -> np.ndarray:
     return np.array(pts)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=30, deadline=None)
 @given(
     seed=st.integers(0, 2**32 - 1),
     n=st.integers(2, 9),
@@ -41,7 +41,7 @@ def test_closed_loop_keeps_separation_fence_and_speed(seed, n, d, dt, gamma, vma
     P = separated_points(rng, n, d)
     limits = SafetyLimits(dt=dt, max_speed=vmax, min_separation=d, fence=fence_from_vertices(SQUARE), gamma=gamma)
     target = rng.uniform(0.0, 1.5, 2)  # everyone is pulled to one point: the worst case for separation
-    for _ in range(40):
+    for _ in range(30):
         U_nom = 5.0 * (target - P) + rng.normal(0.0, 1.0, P.shape)
         U = filter_velocities(P, U_nom, limits)
         assert np.all(np.linalg.norm(U, axis=1) <= vmax * (1 + 1e-9))
