@@ -264,10 +264,15 @@ class Fleet:
                 p = self._last_pos.get(r.name)
                 final[r.name] = None if p is None else [float(x) for x in p]
         active_names = held_names
-        costs: dict[str, float | None] = {"H_h": None, "H_g": None, "upper": None}
+        costs: dict[str, float | None] = {"H_h": None, "H_g": None, "upper": None, "grid_H_h": None}
         if len(active_names) >= 2:
+            from covphoto import grid_configuration
+
             ev = self.coverage.evaluate(np.array([final[n] for n in active_names]))
-            costs = {"H_h": float(ev.H_h), "H_g": float(ev.H_g), "upper": float(ev.upper)}
+            grid = self.coverage.evaluate(grid_configuration(self.coverage.region, len(active_names)))
+            # the uniform grid of as many agents is the baseline the configuration should beat
+            costs = {"H_h": float(ev.H_h), "H_g": float(ev.H_g), "upper": float(ev.upper),
+                     "grid_H_h": float(grid.H_h)}
         captures = [c for r in self.runners for c in r.vehicle.captures()]
         gaps = [g for g in (self._stream_gap(r.vehicle) for r in self.runners) if g is not None]
         result = FleetResult(

@@ -245,7 +245,8 @@ def _print_summary(out: dict[str, Any]) -> None:
     c = out["costs"]
     print(f"mission {'converged' if out['converged'] else 'ended'} ({out['reason']}) in {out['duration_s']:.1f} s")
     if c["H_h"] is not None:
-        print(f"  H_h {c['H_h']:.5f}   H_g {c['H_g']:.5f}   H_g/beta^2 {c['upper']:.5f}")
+        print(f"  H_h {c['H_h']:.5f}   H_g {c['H_g']:.5f}   H_g/beta^2 {c['upper']:.5f}   "
+              f"(uniform grid of {len(out['active'])}: H_h {c['grid_H_h']:.5f})")
     ms = out["min_separation"]
     print(f"  smallest pairwise distance in flight: {ms:.3f} m" if ms is not None else "  no pairwise distance seen")
     print(f"  captures: {len(out['captures'])}")
