@@ -184,3 +184,23 @@ def test_a_command_keeps_its_own_connect_flag(tmp_path):
     assert args.connect == ["udpin://127.0.0.1:14540"] and args.url is None
     rec = recording.open(args, "covphoto", "fly")  # the link list is not taken for a viewer address
     assert rec.close(announce=False) == tmp_path / "f.rrd"
+
+
+def test_inspect_summarises_captures_and_reconstructions(tmp_path):
+    from covphoto import inspect
+
+    path = tmp_path / "compare.rrd"
+    rng = np.random.default_rng(2)
+    rec = recording.open(_parse(["--save", str(path)]), "covphoto", "compare")
+    pose = np.eye(4)
+    for k in range(3):
+        rec.log_image(f"coverage/img_{k:03d}", rng.integers(0, 255, (30, 40, 3), dtype=np.uint8), pose)
+    cams = np.stack([pose] * 3)
+    rec.log_point_cloud(rng.uniform(size=(77, 3)), None, cams, name="coverage")
+    rec.log_point_cloud(rng.uniform(size=(12, 3)), None, cams[:2], name="grid")
+    rec.log_table("| a |\n|---|\n| 1 |\n")
+    rec.close(announce=False)
+    s = inspect.summarize(inspect.read(path))
+    assert s["captures"] == 3 and s["capture_names"] == [f"coverage/img_{k:03d}" for k in range(3)]
+    assert s["reconstructions"] == {"coverage": {"points": 77, "cameras": 3}, "grid": {"points": 12, "cameras": 2}}
+    assert s["comparison"] is True
