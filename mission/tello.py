@@ -26,6 +26,14 @@ sent for ``keepalive_s`` (5 s by default) while airborne and no blocking
 command is in flight, it sends ``rc 0 0 0 0``.  Read commands are not used for
 keep-alive (they are not counted as commands by every firmware).
 ``emergency`` (motors off) is sent only by :meth:`TelloVehicle.abort`.
+
+Lost link: after ``lost_link_s`` (3 s) without a state line the rc stream and
+the keep-alive stop and ``land`` is sent blind a few times, so a drone that
+still hears us lands, and one that hears nothing is left to its own 15 s
+auto-land; nothing of ours keeps a drone we cannot see in the air.
+
+``covphoto fly --backend tello`` builds the fleet with :func:`open_tello_vehicles`
+from the mission file's ``[tello]`` table (:func:`make_tello_fleet` lists it).
 """
 
 from __future__ import annotations
