@@ -1047,8 +1047,6 @@ class Recorder:
         if announce and self.path is not None:
             print(f"recording: {self.path}", file=sys.stderr)
         if self._serve:
-            import time as _time
-
             print("serving the web viewer; Ctrl-C to stop", file=sys.stderr)
             try:
                 while True:
