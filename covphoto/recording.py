@@ -35,9 +35,9 @@ Entity tree (region frame: east-north-up metres, z up)::
     /world/cameras/<name>                Transform3D + Pinhole: camera pose at capture (true 3D;
                                          shown in the "Cameras in 3D" view, not on the map)
     /world/cameras/<name>/image          Image (JPEG-compressed)
-    /costs/H_h, /costs/H_g, /costs/upper Scalars (upper = H_g / beta^2)
     /world/trails/<id>                   LineStrips3D: the vehicle's path, one piece per flush
                                          (the blueprint shows its whole history)
+    /costs/H_h, /costs/H_g, /costs/upper Scalars (upper = H_g / beta^2)
     /vehicles/altitude|speed|armed|link/<id>  Scalars (m, m/s, 0/1, 0/1)  [time]
     /vehicles/mode/<id>                  TextLog, one row per mode change
     /events[/<kind>[/<vehicle>]]         TextLog: fleet events, STATUSTEXT; kinds such as
@@ -49,10 +49,12 @@ Entity tree (region frame: east-north-up metres, z up)::
 Timelines: ``step`` (sequence: planner iteration or fleet-loop cycle) and
 ``time`` (duration: seconds of flight, from the caller's injected clock).
 
-Cost: every method is cheap enough for a 20 Hz setpoint loop. The SDK encodes
-and writes in its own thread; :meth:`Recorder.log_vehicle` (called per vehicle
-per cycle) only appends to a buffer that is sent as columns about once a
-second, so the loop pays microseconds per call (``bench/bench_logging.py``).
+Cost: a flight loop must never wait for logging. Every ``log_*`` call only
+copies its arrays onto a bounded queue (a full queue drops and counts, it never
+blocks); a worker thread builds the archetypes, handing the GIL back after each
+call, and the SDK encodes and writes in its own threads. Vehicle states are
+buffered per vehicle and sent as columns about once a second. Measured in
+``bench/bench_logging.py``.
 """
 
 from __future__ import annotations
