@@ -811,6 +811,15 @@ def make_tello_fleet(
     names = [v.name or f"tello{k + 1}" for k, v in enumerate(vehicles)]
     starts = {n: tuple(v.home_offset) if v.home_offset is not None else (0.0, 0.0) for n, v in zip(names, vehicles)}
     if kind == "pads":
+        from covphoto.errors import InputError
+
+        for k, v in enumerate(vehicles):
+            if v.home_offset is None:
+                # pads are not seen from the ground: before take-off the drone is where the file says
+                raise InputError(
+                    f"vehicles[{k}].home_offset is required with tello.pose = pads "
+                    "(the [east, north] where the drone sits before take-off)"
+                )
         pads = [
             PadLocation(int(p[0]), float(p[1]), float(p[2]), math.radians(float(p[3]) if len(p) > 3 else 0.0))
             for p in opt.get("pads", [])

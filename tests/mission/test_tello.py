@@ -443,3 +443,15 @@ def test_mocap_json_drives_a_drone_facing_east(rig) -> None:
         stop.set()
         th.join()
         src.close()
+
+
+def test_pads_need_each_drone_start_position() -> None:
+    from covphoto.errors import InputError
+    from mission.config import VehicleConfig
+    from mission.tello import make_tello_fleet
+
+    with pytest.raises(InputError, match=r"vehicles\[1\]\.home_offset"):
+        make_tello_fleet(
+            [VehicleConfig("tello://127.0.0.1:9", home_offset=(0.2, 0.2)), VehicleConfig("tello://127.0.0.1:10")],
+            {"pads": [[1, 0.5, 0.5]], "bind": "127.0.0.1", "command_port": 0, "state_port": 0, "camera": False},
+        )
