@@ -279,6 +279,7 @@ def blueprint(
     has_events: bool = True,
     has_table: bool = False,
     timeline: str = "step",
+    has_map: bool = True,
 ) -> Any:
     """Build the default layout: map, cost plots, vehicles, events, cameras, 3D reconstruction.
 
@@ -300,6 +301,8 @@ def blueprint(
         Whether to show the ``/comparison`` document.
     timeline
         The timeline selected on opening: ``"step"`` for plans, ``"time"`` for flights.
+    has_map
+        Whether anything was put on the map (region, agents, vehicles).
 
     Returns
     -------
@@ -363,14 +366,17 @@ def blueprint(
         tabs.append(rrb.Spatial3DView(origin="/reconstruction", name="3D reconstruction"))
     if has_table:
         tabs.append(rrb.TextDocumentView(origin="/comparison", name="Comparison"))
-    left: list[Any] = [map_view]
-    if tabs:
-        left.append(rrb.Tabs(*tabs))
-    layout = rrb.Horizontal(
-        rrb.Vertical(*left, row_shares=[3, 2][: len(left)]) if len(left) > 1 else map_view,
-        rrb.Vertical(*right),
-        column_shares=[3, 2],
-    )
+    if not has_map and tabs:  # e.g. ``reconstruct``: no region, no agents; its 3D views take the room
+        layout = rrb.Horizontal(rrb.Tabs(*tabs), rrb.Vertical(*right[2:]), column_shares=[3, 1])
+    else:
+        left: list[Any] = [map_view]
+        if tabs:
+            left.append(rrb.Tabs(*tabs))
+        layout = rrb.Horizontal(
+            rrb.Vertical(*left, row_shares=[3, 2]) if len(left) > 1 else map_view,
+            rrb.Vertical(*right),
+            column_shares=[3, 2],
+        )
     return rrb.Blueprint(
         layout,
         rrb.SelectionPanel(state="collapsed"),
@@ -1002,6 +1008,7 @@ class Recorder:
                 has_events=self._has_events,
                 has_table=self._table,
                 timeline="time" if self._has_vehicles else "step",
+                has_map=self._bounds is not None or self._has_vehicles or self._prev is not None,
             ),
             make_active=False,
             make_default=True,
