@@ -45,6 +45,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     faults.add_argument("--battery-drain", type=float, help="battery fraction lost per second while armed")
     parser.add_argument("--duration", type=float, help="stop after this many seconds (default: until Ctrl-C)")
     parser.add_argument("--json", action="store_true", help="print the endpoints as one JSON object")
+    from covphoto import recording
+
+    recording.add_args(parser)
 
 
 def _read_layout(value: str, n: int) -> object:
@@ -128,6 +131,12 @@ def run(args: argparse.Namespace) -> int:
         fleet.start()
     except OSError as exc:
         raise InputError(f"cannot bind the vehicle ports ({exc.strerror}); try --free-ports") from exc
+    from covphoto import recording
+    from sim import px4
+
+    rec = recording.open(args, "covphoto", "sim")
+    seen = [0] * n  # STATUSTEXTs already recorded, per vehicle
+    t0 = time.monotonic()
     try:
         if args.json:
             print(json.dumps({"vehicles": [e.to_dict() for e in fleet.endpoints]}), flush=True)
@@ -142,6 +151,14 @@ def run(args: argparse.Namespace) -> int:
             time.sleep(0.2 if t_end is None else max(0.0, min(0.2, t_end - time.monotonic())))
             if fleet.error is not None:
                 raise RuntimeError(f"simulator loop failed: {fleet.error}")
+            t = time.monotonic() - t0  # ground truth, as the simulator has it
+            for i, v in enumerate(fleet.vehicles):
+                rec.log_vehicle(t, v.sysid, (v.east, v.north, v.alt), (v.vn ** 2 + v.ve ** 2) ** 0.5,
+                                px4.mode_name(v.mode), v.armed, True)
+                for _, severity, text in v.statustexts[seen[i]:]:
+                    rec.log_event(t, text, "WARN" if severity <= 4 else "INFO", vehicle=v.sysid, kind="statustext")
+                seen[i] = len(v.statustexts)
     finally:
         fleet.stop()
+        rec.close()
     return 0
