@@ -526,7 +526,8 @@ class SimFleet:
             if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
                 raise ValueError(f"renderer returned {img.shape} {img.dtype}, expected (H, W, 3) uint8")
             path = os.path.abspath(os.path.join(self.image_dir, f"sys{req.sysid:03d}_img{req.image_index:05d}.png"))
-            if not cv2.imwrite(path, img):
+            # Renderers return RGB (sim.camera's contract); OpenCV writes BGR.
+            if not cv2.imwrite(path, cv2.cvtColor(img, cv2.COLOR_RGB2BGR)):
                 raise OSError(f"could not write {path}")
             req.path, req.ok = path, True
         except Exception:  # the capture fails, the vehicle keeps flying

@@ -292,7 +292,9 @@ def test_camera_capture_writes_an_image_and_reports_its_geotag(tmp_path):
 
     def renderer(east, north, alt, yaw):
         calls.append((east, north, alt, yaw))
-        return np.full((48, 64, 3), 200, np.uint8)
+        img = np.zeros((48, 64, 3), np.uint8)
+        img[..., 0] = 200  # pure red in the renderers' RGB
+        return img
 
     with SimFleet(2, layout=[[0.0, 0.0], [10.0, 20.0]], image_dir=str(tmp_path), renderer=renderer) as fleet:
         c = Client(fleet.endpoints[1])
@@ -307,7 +309,9 @@ def test_camera_capture_writes_an_image_and_reports_its_geotag(tmp_path):
             assert calls[0][:3] == pytest.approx((10.0, 20.0, 0.0))
             path = cap.file_url.removeprefix("file://")
             assert cap.file_url.startswith("file://") and os.path.dirname(path) == str(tmp_path)
-            assert cv2.imread(path).shape == (48, 64, 3)
+            written = cv2.imread(path)  # OpenCV reads BGR: red is the last channel
+            assert written.shape == (48, 64, 3)
+            assert written[..., 2].min() == 200 and written[..., :2].max() == 0
             # interval capture: 3 images 0.2 s apart
             assert c.command(ml.MAV_CMD_IMAGE_START_CAPTURE, 0, 0.2, 3, comp=100) == ml.MAV_RESULT_ACCEPTED
             caps = [m for m in c.collect(1.5) if m.get_type() == "CAMERA_IMAGE_CAPTURED"]
