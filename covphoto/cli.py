@@ -26,7 +26,7 @@ COMMANDS: dict[str, str] = {
     "density": "covphoto.commands.density",
     "reconstruct": "covphoto.commands.reconstruct",
     "compare": "covphoto.commands.compare",
-    "fly": "mission.fly",
+    "fly": "covphoto.commands.fly",
     "agent": "mission.agent",
     "sim": "sim.cli",
     "sim-tello": "sim.tello_cli",

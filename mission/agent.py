@@ -104,7 +104,8 @@ class AgentResult:
 
 
 def run_agent(cfg: Any, coverage: Any, vehicle: Any, neighbours: NeighbourTable, origin: Any, *,
-              clock: Any, stop: threading.Event, altitude: float | None = None) -> AgentResult:
+              clock: Any, stop: threading.Event, altitude: float | None = None,
+              recorder: Any | None = None) -> AgentResult:
     """Fly one vehicle with the per-agent controller until it and its neighbours are still.
 
     Parameters
@@ -122,7 +123,14 @@ def run_agent(cfg: Any, coverage: Any, vehicle: Any, neighbours: NeighbourTable,
     from mission.offboard import Runner, Step, Timeouts
     from mission.safety import SafetyLimits, fence_from_vertices, filter_agent
 
+    from covphoto import recording
+
+    rec = recorder if recorder is not None else recording.Recorder(None)
     t0 = clock.now()
+    rec.log_region(cfg.vertices)
+    if hasattr(coverage, "density"):  # a RemoteCoverage proxy may not carry them
+        rec.log_density(coverage.density, coverage.region)
+    cycle = 0
     runner = Runner(vehicle, cfg.altitude if altitude is None else altitude,
                     Timeouts(takeoff=cfg.step_timeout_s + 10, offboard=cfg.step_timeout_s / 2), clock)
     limits = SafetyLimits(dt=1.0 / cfg.rate_hz, max_speed=cfg.max_speed,
@@ -171,6 +179,8 @@ def run_agent(cfg: Any, coverage: Any, vehicle: Any, neighbours: NeighbourTable,
                 s = vehicle.state()
                 if s.heartbeat_age > NEIGHBOUR_TIMEOUT_S:
                     reason = "own vehicle lost"
+                    rec.log_event(now - t0, f"{vehicle.name}: own vehicle lost", "ERROR", vehicle=vehicle.name,
+                                  kind="dropped")
                     runner.drop("no heartbeat")
                     break
                 if s.mode != "OFFBOARD":
@@ -180,6 +190,8 @@ def run_agent(cfg: Any, coverage: Any, vehicle: Any, neighbours: NeighbourTable,
                     continue
                 if s.battery is not None and s.battery < cfg.rtl_below:
                     reason = "low battery"
+                    rec.log_event(now - t0, f"{vehicle.name}: low battery, returning home", "WARN",
+                                  vehicle=vehicle.name, kind="failsafe")
                     runner.return_home()
                     break
                 others, nbs = others_now()
@@ -192,6 +204,14 @@ def run_agent(cfg: Any, coverage: Any, vehicle: Any, neighbours: NeighbourTable,
                 else:
                     u = np.zeros(2)
                 vehicle.set_velocity(u)
+                # this agent's view: itself first, then the neighbours it heard (enqueued only)
+                rec.log_step(cycle, np.vstack([p[None, :], others]) if len(others) else p[None, :],
+                             radius=cfg.radius, time=now - t0,
+                             labels=[vehicle.name] + [f"sys{nb.system_id}" for nb in nbs])
+                rec.log_vehicle(now - t0, vehicle.name, (*p, s.altitude or 0.0),
+                                0.0 if s.velocity is None else float(np.hypot(*s.velocity)), s.mode, s.armed,
+                                s.connected)
+                cycle += 1
                 nb_speed = max((float(np.hypot(*nb.vel)) for nb in nbs), default=0.0)
                 if max(float(np.linalg.norm(u)), nb_speed) < cfg.speed_threshold:
                     still_since = now if still_since is None else still_since
@@ -227,6 +247,12 @@ def run_agent(cfg: Any, coverage: Any, vehicle: Any, neighbours: NeighbourTable,
         if runner.step in (Step.FLYING, Step.HOLDING, Step.STARTING_OFFBOARD, Step.LANDING):
             runner.land()
     s = vehicle.state()
+    if s.position is not None:
+        rec.log_vehicle(clock.now() - t0, vehicle.name, (*s.position, s.altitude or 0.0), 0.0, s.mode, s.armed,
+                        s.connected)
+    for c in vehicle.captures():
+        rec.log_event(clock.now() - t0, f"{vehicle.name} captured image {c.index}", vehicle=vehicle.name,
+                      kind="capture")
     return AgentResult(vehicle.name, final, converged, reason, runner.step.value, s.landed, sorted(heard),
                        [c.to_dict() for c in vehicle.captures()], min_sep, clock.now() - t0, runner.events)
 
@@ -248,6 +274,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--origin", metavar="LAT,LON,ALT", help="region-frame origin (overrides the mission file)")
     parser.add_argument("--signing-key", metavar="HEX", help="MAVLink 2 signing key (64 hex digits)")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    from covphoto import recording
+
+    recording.add_args(parser)  # agent keeps its own --connect (its vehicle link); --url reaches a viewer
 
 
 def run(args: argparse.Namespace) -> int:
@@ -292,12 +321,14 @@ def run(args: argparse.Namespace) -> int:
             vehicle.connect(20.0)
             origin = vehicle.state().home
             log.warning("agent: no origin given: using our own home; every agent must be given the same origin")
+        from covphoto import recording
         from mission.compute import RemoteCoverage
 
         compute = RemoteCoverage(coverage)  # numpy off this process's GIL: the stream stays on time
         try:
             with stop_on_signals(stop):
-                res = run_agent(cfg, compute, vehicle, table, origin, clock=clock, stop=stop)
+                with recording.open(args, "covphoto", "agent") as rec:
+                    res = run_agent(cfg, compute, vehicle, table, origin, clock=clock, stop=stop, recorder=rec)
         finally:
             compute.close()
         vehicle.close()

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from covphoto import recording
 from mission.clock import Clock, MonotonicClock
 from mission.config import MissionConfig
 from mission.controller import FleetController
@@ -129,6 +130,7 @@ class Fleet:
         controller: Callable[[np.ndarray], np.ndarray] | None = None,
         on_cycle: Callable[[dict[str, Any]], None] | None = None,
         offload: bool = True,
+        recorder: recording.Recorder | None = None,
     ) -> None:
         self.config = config
         self.coverage = coverage
@@ -149,6 +151,10 @@ class Fleet:
             compute, config.gain, config.max_speed, config.controller, config.refine_softness, config.refine_speed,
             config.refine_decay_s, config.rate_hz)
         self.on_cycle = on_cycle
+        # The recorder only enqueues (covphoto.recording): logging never holds up this loop.
+        self.rec = recorder if recorder is not None else recording.Recorder(None)
+        self._t0 = self.clock.now()
+        self._texts: dict[str, tuple[str, ...]] = {}
         self.min_separation = float("inf")
         self._busy: dict[str, threading.Thread] = {}
         self._monitor_stop = threading.Event()
@@ -171,9 +177,24 @@ class Fleet:
         th = self._busy.get(r.name)
         return th is not None and th.is_alive()
 
+    def _record_states(self) -> None:
+        """Every vehicle's state and its new STATUSTEXTs into the recording."""
+        t = self.clock.now() - self._t0
+        for r in self.runners:
+            s = r.vehicle.state()
+            if s.position is not None:
+                speed = 0.0 if s.velocity is None else float(np.hypot(*s.velocity))
+                self.rec.log_vehicle(t, r.name, (*s.position, s.altitude or 0.0), speed, s.mode, s.armed, s.connected)
+            msgs, prev = tuple(s.messages), self._texts.get(r.name, ())
+            k = next((k for k in range(min(len(prev), len(msgs)), -1, -1) if prev[len(prev) - k:] == msgs[:k]), 0)
+            for text in msgs[k:]:
+                self.rec.log_event(t, text, "INFO", vehicle=r.name, kind="statustext")
+            self._texts[r.name] = msgs
+
     def _monitor(self) -> None:
         """Record the smallest pairwise distance among airborne, not-dropped vehicles, at 20 Hz."""
         while not self._monitor_stop.is_set():
+            self._record_states()
             pts = []
             for r in self.runners:
                 if r.step in (Step.DROPPED, Step.IDLE, Step.CONNECTING):
@@ -191,8 +212,10 @@ class Fleet:
 
     def run(self) -> FleetResult:
         """Fly the whole mission and return what happened (never raises for a vehicle fault)."""
-        t0 = self.clock.now()
+        t0 = self._t0 = self.clock.now()
         cfg = self.config
+        self.rec.log_region(cfg.vertices)
+        self.rec.log_density(self.coverage.density, self.coverage.region)
         log.info("mission: %d vehicles, r = %.3f m, altitude %.2f m, %g Hz, d_min %.3f m (+%.3f margin)",
                  len(self.runners), cfg.radius, cfg.altitude, cfg.rate_hz, cfg.min_separation, cfg.margin)
         parallel(lambda r: r.connect(), self.runners)
@@ -256,6 +279,7 @@ class Fleet:
                     th.join(timeout=self.timeouts.land + self.timeouts.disarm)
             self._monitor_stop.set()
             monitor.join(timeout=1.0)
+            self._record_states()  # the final states (landed, disarmed)
             if self._remote is not None:
                 self._remote.close()
 
@@ -274,6 +298,7 @@ class Fleet:
             costs = {"H_h": float(ev.H_h), "H_g": float(ev.H_g), "upper": float(ev.upper),
                      "grid_H_h": float(grid.H_h)}
         captures = [c for r in self.runners for c in r.vehicle.captures()]
+        self._record_result(captures, final, active_names, costs, cycles)
         gaps = [g for g in (self._stream_gap(r.vehicle) for r in self.runners) if g is not None]
         result = FleetResult(
             final=final,
@@ -346,17 +371,23 @@ class Fleet:
                 if s.heartbeat_age > HEARTBEAT_LOSS_S:
                     r.vehicle.set_velocity(np.zeros(2))
                     r.drop(f"no heartbeat for {s.heartbeat_age:.1f} s")
+                    self.rec.log_event(now - self._t0, f"{r.name} dropped: no heartbeat for {s.heartbeat_age:.1f} s",
+                                       "WARN", vehicle=r.name, kind="dropped")
                     log.warning("mission: %s dropped; the others re-cover Q", r.name)
                     still_since = None
                     if hasattr(self.controller, "restart"):
                         self.controller.restart()
                 elif s.battery is not None and s.battery < cfg.rtl_below:
                     log.warning("mission: %s battery %.0f %%: returning to launch", r.name, 100 * s.battery)
+                    self.rec.log_event(now - self._t0, f"{r.name} battery {100 * s.battery:.0f} %: returning to launch",
+                                       "WARN", vehicle=r.name, kind="failsafe")
                     self._background(r, r.return_home)
                     r.step = Step.RETURNING
                     still_since = None
                 elif s.phase != Phase.VELOCITY and s.mode != "OFFBOARD":
                     log.warning("mission: %s left velocity control (mode %s)", r.name, s.mode)
+                    self.rec.log_event(now - self._t0, f"{r.name} left velocity control (mode {s.mode})", "WARN",
+                                       vehicle=r.name, kind="mode")
                     self._background(r, r.restart_velocity_control)
                     still_since = None
             active = [r for r in self.runners if r.step == Step.FLYING and not self._is_busy(r)
@@ -389,6 +420,7 @@ class Fleet:
                     return True, "converged", cycles, late, history
             else:
                 still_since = None
+            costs = None
             if now >= next_report:
                 next_report = now + 1.0
                 history.append((now - start, {r.name: P[i].tolist() for i, r in enumerate(active)}))
@@ -399,6 +431,9 @@ class Fleet:
                 if self.on_cycle is not None:
                     self.on_cycle({"t": now - start, "H_h": ev.H_h, "H_g": ev.H_g, "positions": P,
                                    "names": [r.name for r in active], "speed": speed})
+                costs = {"H_h": float(ev.H_h), "H_g": float(ev.H_g), "upper": float(ev.H_g) / self.coverage.beta ** 2}
+            self.rec.log_step(cycles, P, costs=costs, radius=cfg.radius, time=now - self._t0,
+                              labels=[r.name for r in active])
             next_t += period
             delay = next_t - self.clock.now()
             if delay < 0:
@@ -407,6 +442,24 @@ class Fleet:
                     next_t = self.clock.now()
                 continue
             self.clock.sleep(delay)
+
+    def _record_result(self, captures: list[CaptureRecord], final: dict[str, list[float] | None],
+                       active: list[str], costs: dict[str, float | None], cycles: int) -> None:
+        """Captured images at their poses (files read by the recorder's thread) and the held configuration."""
+        from urllib.parse import unquote, urlparse
+
+        t = self.clock.now() - self._t0
+        for c in captures:
+            path = unquote(urlparse(c.file_url).path) if c.file_url.startswith("file:") else ""
+            if path and c.position is not None:
+                pose = np.eye(4)
+                pose[:3, :3] = np.diag([1.0, -1.0, -1.0])  # nadir camera, image top to the north
+                pose[:3, 3] = [c.position[0], c.position[1], c.relative_alt or self.config.altitude]
+                self.rec.log_image(c.vehicle, path, pose, time=t)
+            self.rec.log_event(t, f"{c.vehicle} captured image {c.index}", vehicle=c.vehicle, kind="capture")
+        if len(active) >= 2:
+            held = np.array([final[n] for n in active])
+            self.rec.log_step(cycles, held, costs=costs, radius=self.config.radius, time=t, labels=active)
 
     def _capture(self, runners: list[Runner], wait_s: float = 5.0) -> None:
         """Trigger every camera in the same cycle, collect, retry the missing ones once."""

@@ -8,9 +8,9 @@ Flags override the mission file.  With ``--json`` one JSON object goes to
 stdout (``final``, ``vehicles``, ``captures``, ``min_separation``,
 ``duration_s``, ``costs``, ...); logs and progress go to stderr.
 
-This module is a command (composition root): with ``--sim`` it starts the
-simulator of ``sim/`` in-process, which is the only place ``mission`` code
-touches ``sim`` (lazily); the mission library itself never imports it.
+The command line and ``--sim`` wiring live in :mod:`covphoto.commands.fly` (the CLI
+layer), which starts the simulator of ``sim/`` and hands it to :func:`run`, so
+``mission`` never imports ``sim``.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import logging
 import signal
 import sys
 import threading
-from dataclasses import replace
+from collections.abc import Callable
 from typing import Any
 
 from covphoto.errors import InputError
@@ -52,6 +52,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--kill", action="append", default=[], metavar="I@T",
                         help="with --sim: kill simulated vehicle I (0-based) T seconds after the start (fault drill)")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    from covphoto import recording
+
+    recording.add_args(parser)  # rerun's flags; fly keeps its own --connect (vehicle links), --url reaches a viewer
 
 
 def _parse_connect(urls: list[str]):
@@ -142,28 +145,13 @@ def sim_layout(cfg, n: int, seed: int = 0):
     raise InputError(f"--sim {n}: cannot place {n} vehicles {gap:.2f} m apart in the region")
 
 
-@contextlib.contextmanager
-def simulated_fleet(n: int, cfg, **sim_kw: Any):
-    """Start ``n`` simulated PX4 vehicles of ``sim/`` (lazily imported) and point ``cfg`` at them.
+def run(args: argparse.Namespace, simulator: Callable[..., Any] | None = None) -> int:
+    """Fly the mission of ``args``.
 
-    The vehicles start on the ground at seeded random positions inside Q; the
-    region frame's origin is the simulator's home.
+    ``simulator`` is the ``--sim`` wiring, a context manager ``simulator(n, cfg)``
+    yielding ``(sim_fleet, cfg)`` with ``cfg`` pointed at the simulated vehicles.  The
+    CLI layer (``covphoto.commands.fly``) passes it, so this module never imports ``sim``.
     """
-    import sim
-    from mission.config import VehicleConfig
-    from mission.vehicle import GeoPoint
-
-    if n < 2:
-        raise InputError("--sim needs at least 2 vehicles")
-    sim_kw.setdefault("layout", sim_layout(cfg, n))
-    sim_kw.setdefault("gcs_port", False)
-    with sim.SimFleet(n, **sim_kw) as fleet:
-        vehicles = tuple(VehicleConfig(connect=f"udpin://{e.host}:{e.client_port}", system_id=e.sysid)
-                         for e in fleet.endpoints)
-        yield fleet, replace(cfg, vehicles=vehicles, origin=GeoPoint(*fleet.home))
-
-
-def run(args: argparse.Namespace) -> int:
     from mission.backends import open_vehicles
     from mission.clock import MonotonicClock
     from mission.config import build_coverage
@@ -185,10 +173,15 @@ def run(args: argparse.Namespace) -> int:
     _setup_logging()
     stop = threading.Event()
     clock = MonotonicClock()
+    from covphoto import recording
+
     with contextlib.ExitStack() as stack:
+        rec = stack.enter_context(recording.open(args, "covphoto", "fly"))
         sim_fleet = None
         if args.sim is not None:
-            sim_fleet, cfg = stack.enter_context(simulated_fleet(args.sim, cfg))
+            if simulator is None:
+                raise InputError("--sim needs the simulator: run it as `covphoto fly --sim N`")
+            sim_fleet, cfg = stack.enter_context(simulator(args.sim, cfg))
             for i, _ in kills:
                 if not 0 <= i < args.sim:
                     raise InputError(f"--kill {i}: no simulated vehicle {i}")
@@ -199,7 +192,7 @@ def run(args: argparse.Namespace) -> int:
             tm.daemon = True
             tm.start()
             stack.callback(tm.cancel)
-        fleet = Fleet(vehicles, cfg, coverage, clock=clock, stop=stop)
+        fleet = Fleet(vehicles, cfg, coverage, clock=clock, stop=stop, recorder=rec)
         with stop_on_signals(stop):
             result = fleet.run()
     out = result.to_dict()

@@ -56,7 +56,7 @@ def test_simulated_flight_recording_agrees_with_the_fleet(tmp_path, capsys):
     from mission.clock import MonotonicClock
     from mission.config import build_coverage, default_mission
     from mission.fleet import Fleet
-    from mission.fly import simulated_fleet
+    from covphoto.commands.fly import simulated_fleet
 
     rrd = tmp_path / "fly.rrd"
     parser = argparse.ArgumentParser()
