@@ -453,20 +453,13 @@ def build_coverage(cfg: MissionConfig):  # -> covphoto.Coverage
 
 
 def parse_density_arg(value: str) -> dict[str, Any]:
-    """``--density``: a preset name, or a JSON file holding GaussianMixture.to_dict()."""
-    p = Path(value)
-    if p.suffix.lower() == ".json":
-        if not p.is_file():
-            raise InputError(f"--density: no such file {value!r}")
-        try:
-            d = json.loads(p.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as exc:
-            raise InputError(f"--density: not valid JSON ({exc.msg})") from None
-        _build_density(d, "--density")
-        return d
-    d = {"preset": value}
-    _build_density(d, "--density")
-    return d
+    """``--density``: a preset name, or a density file (TOML or JSON) as ``covphoto`` reads it."""
+    from covphoto.files import load_density
+
+    try:
+        return load_density(value).to_dict()
+    except InputError as exc:
+        raise InputError(f"--density: {exc}") from None
 
 
 def parse_region_arg(value: str, origin: GeoPoint | None) -> tuple[np.ndarray, GeoPoint | None]:

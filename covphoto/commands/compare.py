@@ -106,7 +106,7 @@ def _render_sets(world: Any, camera: Any, configs: dict[str, np.ndarray], out: P
 
 def run(args: argparse.Namespace) -> int:
     from covphoto import Coverage, Region, grid_configuration, plan, random_configuration
-    from covphoto.commands.density import load_density
+    from covphoto.files import load_density
     from covphoto.commands.reconstruct import open_recording
     from covphoto.photogrammetry import load_points, reconstruct
 

@@ -17,7 +17,6 @@ import csv
 import json
 import sys
 from pathlib import Path
-from typing import Any
 from urllib.parse import unquote, urlparse
 
 import numpy as np
@@ -39,7 +38,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                           "capture records with file_url and position; default: positions.csv beside the images")
     fit.add_argument("--components", type=int, metavar="K", help="number of peaks (default: chosen by BIC)")
     fit.add_argument("--output", "-o", default="density.json", metavar="FILE",
-                     help="density file to write (default density.json)")
+                     help="density file to write, .toml or .json (default density.json)")
     fit.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     fit.set_defaults(_action=_run_fit)
 
@@ -59,20 +58,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     return int(args._action(args) or 0)
-
-
-def load_density(spec: str) -> Any:
-    """A preset name (``phi1``, ``phi2``) or a density JSON file -> GaussianMixture."""
-    from covphoto import GaussianMixture
-
-    p = Path(spec)
-    if p.suffix.lower() == ".json" or p.is_file():
-        try:
-            d = json.loads(p.read_text())
-        except (OSError, ValueError) as exc:
-            raise InputError(f"--density: cannot read {spec}: {exc}") from None
-        return GaussianMixture.from_dict(d.get("density", d) if isinstance(d, dict) else d)
-    return GaussianMixture.preset(spec)
 
 
 def _collect_images(items: list[str]) -> list[Path]:
@@ -125,6 +110,7 @@ def _read_positions(path: Path) -> dict[str, tuple[float, float]]:
 
 def _run_fit(args: argparse.Namespace) -> int:
     from covphoto import GaussianMixture
+    from covphoto.files import save_density
     from covphoto.photogrammetry import count_features
 
     images = _collect_images(args.images)
@@ -144,9 +130,7 @@ def _run_fit(args: argparse.Namespace) -> int:
     y = np.asarray(counts, float)
     phi = GaussianMixture.fit(P, y, components=args.components)
     d = phi.to_dict()
-    out = Path(args.output)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(d, indent=2) + "\n")
+    out = save_density(args.output, phi)  # .toml or JSON, as plan and fly read them
     if args.json:
         print(json.dumps({"density": d, "components": len(d["components"]), "output": str(out),
                           "samples": [{"image": img.name, "east": float(p[0]), "north": float(p[1]),
@@ -161,6 +145,7 @@ def _run_fit(args: argparse.Namespace) -> int:
 
 
 def _run_survey(args: argparse.Namespace) -> int:
+    from covphoto.files import load_density
     from sim.camera import Camera, capture_set, make_renderer
     from sim.world import generate_world
 
