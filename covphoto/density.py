@@ -182,6 +182,7 @@ class GaussianMixture:
         *,
         max_components: int = 5,
         fit_floor: bool = True,
+        min_gain: float = 0.5,
     ) -> GaussianMixture:
         """Least-squares fit of a mixture to density measurements (paper, Section IV).
 
@@ -193,8 +194,12 @@ class GaussianMixture:
 
         Components are added greedily: the fit with ``k`` peaks starts from the fit
         with ``k - 1`` peaks plus a new peak at the largest positive residual.  With
-        ``components=None``, ``k`` is chosen in ``1..max_components`` by the Bayesian
-        information criterion, N ln(RSS/N) + p ln N.
+        ``components=None``, ``k`` grows in ``1..max_components`` while the Bayesian
+        information criterion N ln(RSS/N) + p ln N falls *and* the new peak removes at
+        least ``min_gain`` of the remaining squared residual.  The second condition is
+        there because real feature counts are not exactly a sum of Gaussians: BIC, which
+        assumes the model is right, keeps adding peaks to fit each object group's shape
+        (on SIFT counts of a three-group scene it chose five).
 
         Parameters
         ----------
@@ -208,6 +213,9 @@ class GaussianMixture:
             Largest k tried by the automatic choice.
         fit_floor : bool
             Fit the floor too (else floor = 0).
+        min_gain : float
+            Automatic choice only: the least fraction of the squared residual a new peak
+            must remove to be kept.
 
         Returns
         -------
@@ -268,10 +276,13 @@ class GaussianMixture:
                 bic = len(yn) * np.log(rss / len(yn)) + n_par(k) * np.log(len(yn))
                 floor, A, mu, s = unpack(theta, k)
                 gm = cls(A * scale, mu, s, float(floor) * scale)
-                if best is None or bic < best[0]:
-                    best = (bic, gm)
+                if components is not None:
+                    return gm
+                if best is not None and (bic >= best[0] or rss > (1.0 - min_gain) * best[1]):
+                    break
+                best = (bic, rss, gm)
         assert best is not None
-        return best[1]
+        return best[2]
 
     def __repr__(self) -> str:
         return f"GaussianMixture({self.to_dict()!r})"

@@ -76,3 +76,20 @@ def test_fit_refuses_bad_input():
         GaussianMixture.fit(np.eye(2).repeat(5, 0), -np.ones(10))
     with pytest.raises(InputError, match="span an area"):
         GaussianMixture.fit(np.c_[np.arange(10.0), np.zeros(10)], np.ones(10))
+
+
+def test_auto_k_is_not_fooled_by_non_gaussian_groups():
+    # Object groups are not Gaussians: flat-topped bumps at phi2's centres.  BIC alone
+    # keeps adding peaks to fit their shape; the automatic choice must still find three.
+    truth = GaussianMixture.preset("phi2")
+    x = np.linspace(0.05, 1.45, 8)
+    X, Y = np.meshgrid(x, x)
+    P = np.c_[X.ravel(), Y.ravel()]
+    v = np.full(len(P), 20.0)
+    for A, mu, s in zip(truth.amplitudes, truth.means, truth.sigmas):
+        r = np.linalg.norm(P - mu, axis=1) / (1.5 * s)
+        v += 1000 * A / (1 + r**6)
+    fit = GaussianMixture.fit(P, v)
+    assert fit.components == 3
+    d = np.linalg.norm(truth.means[:, None] - fit.means[None], axis=2)
+    assert d.min(axis=1).max() < 0.05

@@ -38,6 +38,9 @@ def test_fit_recovers_the_true_peaks(density: str, k: int, tmp_path: Path, capsy
     # plain floor gives (almost) no features: the counts far from every peak are small
     counts = np.array([s["features"] for s in out["samples"]])
     assert counts.max() > 500 and np.sort(counts)[:8].max() <= 10
+    # left to choose k itself, the fit finds the world's number of object groups
+    P = np.array([[s["east"], s["north"]] for s in out["samples"]])
+    assert GaussianMixture.fit(P, counts).components == k
 
 
 def test_fit_reads_capture_records_and_rejects_missing_geotags(tmp_path: Path,
