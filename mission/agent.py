@@ -258,19 +258,13 @@ def run_agent(cfg: Any, coverage: Any, vehicle: Any, neighbours: NeighbourTable,
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    from mission.fly import add_mission_flags
+
     parser.add_argument("mission", nargs="?", help="mission TOML file (default: the embedded phi1 mission)")
     parser.add_argument("--connect", required=True, metavar="URL",
                         help="the shared MAVLink network (e.g. a mavlink-router endpoint udpin://0.0.0.0:14550)")
     parser.add_argument("--system-id", type=int, required=True, help="system id of our own vehicle")
-    parser.add_argument("--density", help="density preset (phi1, phi2) or a GaussianMixture JSON file")
-    parser.add_argument("--region", help="xmin,ymin,xmax,ymax in metres, or a GeoJSON/KML polygon file")
-    parser.add_argument("--radius", type=float, help="field-of-view radius r, metres")
-    parser.add_argument("--altitude", type=float, help="flight altitude, metres above take-off")
-    parser.add_argument("--rate", type=float, help="control rate, Hz (default 20)")
-    parser.add_argument("--min-separation", type=float, help="minimum distance between vehicles, metres")
-    parser.add_argument("--max-speed", type=float, help="horizontal speed limit, m/s")
-    parser.add_argument("--gain", type=float, help="controller gain k")
-    parser.add_argument("--timeout", type=float, help="convergence timeout, seconds")
+    add_mission_flags(parser, rate_help="control rate, Hz (default 20)")
     parser.add_argument("--origin", metavar="LAT,LON,ALT", help="region-frame origin (overrides the mission file)")
     parser.add_argument("--signing-key", metavar="HEX", help="MAVLink 2 signing key (64 hex digits)")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")

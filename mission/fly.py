@@ -39,15 +39,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              " append #K for system id K (default: the k-th URL is system id k)")
     parser.add_argument("--backend", choices=("pymavlink", "mavsdk", "tello"),
                         help="vehicle backend (default pymavlink)")
-    parser.add_argument("--density", help="density preset (phi1, phi2) or a GaussianMixture JSON file")
-    parser.add_argument("--region", help="xmin,ymin,xmax,ymax in metres, or a GeoJSON/KML polygon file")
-    parser.add_argument("--radius", type=float, help="field-of-view radius r, metres")
-    parser.add_argument("--altitude", type=float, help="flight altitude, metres above take-off")
-    parser.add_argument("--rate", type=float, help="fleet loop rate, Hz (default 20)")
-    parser.add_argument("--min-separation", type=float, help="minimum distance between vehicles, metres")
-    parser.add_argument("--max-speed", type=float, help="horizontal speed limit, m/s")
-    parser.add_argument("--gain", type=float, help="controller gain k")
-    parser.add_argument("--timeout", type=float, help="convergence timeout, seconds")
+    add_mission_flags(parser, rate_help="fleet loop rate, Hz (default 20)")
     parser.add_argument("--sim", type=int, metavar="N", help="start N simulated PX4 vehicles in this process and fly them")
     parser.add_argument("--kill", action="append", default=[], metavar="I@T",
                         help="with --sim: kill simulated vehicle I (0-based) T seconds after the start (fault drill)")
@@ -55,6 +47,19 @@ def configure(parser: argparse.ArgumentParser) -> None:
     from covphoto import recording
 
     recording.add_args(parser)  # rerun's flags; fly keeps its own --connect (vehicle links), --url reaches a viewer
+
+
+def add_mission_flags(parser: argparse.ArgumentParser, rate_help: str) -> None:
+    """The flags that override a mission file, shared by ``fly`` and ``agent`` (see :func:`build_config`)."""
+    parser.add_argument("--density", help="density preset (phi1, phi2) or a density file (.toml or .json)")
+    parser.add_argument("--region", help="xmin,ymin,xmax,ymax in metres, or a GeoJSON/KML polygon file")
+    parser.add_argument("--radius", type=float, help="field-of-view radius r, metres")
+    parser.add_argument("--altitude", type=float, help="flight altitude, metres above take-off")
+    parser.add_argument("--rate", type=float, help=rate_help)
+    parser.add_argument("--min-separation", type=float, help="minimum distance between vehicles, metres")
+    parser.add_argument("--max-speed", type=float, help="horizontal speed limit, m/s")
+    parser.add_argument("--gain", type=float, help="controller gain k")
+    parser.add_argument("--timeout", type=float, help="convergence timeout, seconds")
 
 
 def _parse_connect(urls: list[str]):

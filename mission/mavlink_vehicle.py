@@ -22,6 +22,7 @@ from mission.clock import Clock, MonotonicClock, wait_until
 from mission.frame import local_origin_offset, ned_to_region
 from mission.link import MavLink
 from mission.vehicle import (
+    as_velocity,
     CaptureRecord,
     CommandDenied,
     GeoPoint,
@@ -370,9 +371,7 @@ class MavlinkVehicle(Vehicle):
         return self._stream_on.is_set()
 
     def set_velocity(self, velocity: np.ndarray) -> None:
-        v = np.asarray(velocity, dtype=float).reshape(2)
-        if not np.all(np.isfinite(v)):
-            v = np.zeros(2)
+        v = as_velocity(velocity)
         with self._lock:
             self._setpoint = v
 

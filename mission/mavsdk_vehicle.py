@@ -28,6 +28,7 @@ import numpy as np
 from mission.clock import Clock, MonotonicClock, wait_until
 from mission.frame import geodetic_to_enu, local_origin_offset, ned_to_region
 from mission.vehicle import (
+    as_velocity,
     CaptureRecord,
     CommandDenied,
     GeoPoint,
@@ -353,9 +354,7 @@ class MavsdkVehicle(Vehicle):
             raise VehicleTimeout(f"{self._name}: OFFBOARD not seen in telemetry")
 
     def set_velocity(self, velocity: np.ndarray) -> None:
-        v = np.asarray(velocity, dtype=float).reshape(2)
-        if not np.all(np.isfinite(v)):
-            v = np.zeros(2)
+        v = as_velocity(velocity)
         if self.system is not None and not self._closed:
             self.runtime.submit(self._velocity_ned(v))
 

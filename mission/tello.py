@@ -54,7 +54,8 @@ import numpy as np
 from mission.clock import Clock, MonotonicClock, wait_until
 from mission.tello_link import TelloChannel, TelloError, TelloLink, TelloRefused, TelloTimeout
 from mission.tello_pose import MissionPadPose, MocapMavlinkPose, MocapUdpJsonPose, PadLocation, Pose, PoseSource
-from mission.vehicle import CaptureRecord, CommandDenied, Phase, Vehicle, VehicleError, VehicleState, VehicleTimeout
+from mission.vehicle import (CaptureRecord, CommandDenied, Phase, Vehicle, VehicleError, VehicleState, VehicleTimeout,
+                             as_velocity)
 
 log = logging.getLogger(__name__)
 
@@ -448,9 +449,7 @@ class TelloVehicle(Vehicle):
         self._note(f"velocity control (rc at {self.stream_rate_hz:g} Hz)")
 
     def set_velocity(self, velocity: np.ndarray) -> None:
-        v = np.asarray(velocity, dtype=float).reshape(2)
-        if not np.all(np.isfinite(v)):
-            v = np.zeros(2)
+        v = as_velocity(velocity)
         with self._lock:
             self._setpoint = v
 

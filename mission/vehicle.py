@@ -187,6 +187,12 @@ class CaptureRecord:
         }
 
 
+def as_velocity(velocity: np.ndarray) -> np.ndarray:
+    """A region-frame velocity setpoint (2,) m/s; anything non-finite becomes zero (hold)."""
+    v = np.asarray(velocity, dtype=float).reshape(2)
+    return v if np.all(np.isfinite(v)) else np.zeros(2)
+
+
 class Vehicle(abc.ABC):
     """One vehicle the fleet loop can fly: the backend-neutral interface.
 
