@@ -133,3 +133,26 @@ def test_simulated_flight_recording_agrees_with_the_fleet(tmp_path, capsys):
     for n in names:
         assert (n, "OFFBOARD") in modes  # every vehicle went under velocity control
     assert s["dropped"] == []
+
+
+@pytest.mark.slow
+def test_fly_cli_records_by_itself_and_inspect_agrees(tmp_path, capsys):
+    """`covphoto fly --sim` writes its own recording (no observer); inspect agrees with fly --json,
+    including a vehicle killed mid-flight."""
+    rrd = tmp_path / "fly.rrd"
+    rc = cli.main(["fly", "--sim", "4", "--kill", "3@8", "--json", "--save", str(rrd),
+                   "--altitude", "1.0", "--gain", "2", "--max-speed", "1.0", "--timeout", "60"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0, out["reason"]
+    assert cli.main(["inspect", str(rrd), "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["complete"]
+    assert s["vehicles"] == sorted(out["vehicles"])
+    assert s["captures"] == len(out["captures"]) == 3
+    assert s["dropped"] == ["sys4"]
+    assert s["min_separation_m"] == pytest.approx(out["min_separation"], abs=0.05)
+    for name in ("H_h", "H_g"):
+        assert s["final_costs"][name] == pytest.approx(out["costs"][name], rel=1e-9)
+    for n, v in out["vehicles"].items():
+        if v["position"] is not None and n != "sys4":
+            np.testing.assert_allclose(s["vehicle_states"][n]["final_position"][:2], v["position"], atol=0.05)
