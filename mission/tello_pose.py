@@ -35,6 +35,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
+from mission.frame import ned_to_region
 from mission.tello_link import TelloState
 
 log = logging.getLogger(__name__)
@@ -156,7 +157,39 @@ class MissionPadPose(PoseSource):
             return self._last.get(name)
 
 
-class MocapUdpJsonPose(PoseSource):
+class _MocapFeed(PoseSource):
+    """A pose source filled by a reader thread: subclasses provide ``_loop`` and ``_close_io``."""
+
+    def _start(self, thread_name: str) -> None:
+        self._poses: dict[str, Pose] = {}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name=thread_name, daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        raise NotImplementedError
+
+    def _close_io(self) -> None:
+        raise NotImplementedError
+
+    def _publish(self, poses: Sequence[tuple[str, Pose]]) -> None:
+        with self._lock:
+            self._poses.update(poses)
+
+    def pose(self, name: str) -> Pose | None:
+        with self._lock:
+            return self._poses.get(name)
+
+    def close(self) -> None:
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        self._close_io()
+
+
+class MocapUdpJsonPose(_MocapFeed):
     """Poses from a motion-capture system as UDP JSON datagrams (see the module docstring).
 
     Parameters
@@ -172,12 +205,8 @@ class MocapUdpJsonPose(PoseSource):
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind((host, port))
         self._sock.settimeout(0.2)
-        self._poses: dict[str, Pose] = {}
-        self._lock = threading.Lock()
         self.bad_datagrams = 0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, name="mocap-json", daemon=True)
-        self._thread.start()
+        self._start("mocap-json")
 
     @property
     def address(self) -> tuple[str, int]:
@@ -214,19 +243,9 @@ class MocapUdpJsonPose(PoseSource):
             except (ValueError, KeyError, TypeError):
                 self.bad_datagrams += 1
                 continue
-            with self._lock:
-                for name, p in parsed:
-                    self._poses[name] = p
+            self._publish(parsed)
 
-    def pose(self, name: str) -> Pose | None:
-        with self._lock:
-            return self._poses.get(name)
-
-    def close(self) -> None:
-        if self._stop.is_set():
-            return
-        self._stop.set()
-        self._thread.join(timeout=1.0)
+    def _close_io(self) -> None:
         self._sock.close()
 
 
@@ -235,7 +254,7 @@ def _yaw_ned(q: Sequence[float]) -> float:
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
-class MocapMavlinkPose(PoseSource):
+class MocapMavlinkPose(_MocapFeed):
     """Poses from MAVLink ATT_POS_MOCAP / ODOMETRY (local NED) on a pymavlink connection.
 
     Parameters
@@ -257,12 +276,8 @@ class MocapMavlinkPose(PoseSource):
         self.clock = clock
         self._conn = mavutil.mavlink_connection(url, source_system=250, dialect="common")
         self._names = {int(sysid): name for name, sysid in bodies.items()}
-        self._poses: dict[str, Pose] = {}
-        self._lock = threading.Lock()
         self.ignored = 0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, name="mocap-mavlink", daemon=True)
-        self._thread.start()
+        self._start("mocap-mavlink")
 
     def _loop(self) -> None:
         while not self._stop.is_set():
@@ -285,23 +300,9 @@ class MocapMavlinkPose(PoseSource):
             if not all(math.isfinite(v) for v in vals):
                 self.ignored += 1
                 continue
-            pose = Pose(
-                east=float(msg.y),
-                north=float(msg.x),
-                alt=-float(msg.z),
-                heading=math.pi / 2 - _yaw_ned(msg.q),
-                time=self.clock(),
-            )
-            with self._lock:
-                self._poses[name] = pose
+            east, north, up = ned_to_region(float(msg.x), float(msg.y), float(msg.z))
+            pose = Pose(east=east, north=north, alt=up, heading=math.pi / 2 - _yaw_ned(msg.q), time=self.clock())
+            self._publish([(name, pose)])
 
-    def pose(self, name: str) -> Pose | None:
-        with self._lock:
-            return self._poses.get(name)
-
-    def close(self) -> None:
-        if self._stop.is_set():
-            return
-        self._stop.set()
-        self._thread.join(timeout=1.0)
+    def _close_io(self) -> None:
         self._conn.close()
