@@ -36,6 +36,7 @@ import numpy as np
 
 from mission.clock import Clock, MonotonicClock, wait_until
 from mission.frame import LocalFrame, ned_to_region
+from mission.landing import DESCENT, fly_descent
 from mission.link import MavLink
 from mission.vehicle import (
     as_velocity,
@@ -568,7 +569,45 @@ class MavlinkVehicle(LocalFrame, Vehicle):
             self.set_mode(MODE_LOITER, timeout)
         self._stop_stream()
 
+    def _set_altitude(self, altitude: float) -> None:
+        """The altitude setpoint, metres above the take-off point (the xy setpoint is left as it is)."""
+        with self._lock:
+            if self._local is None:
+                return
+            z_now = self._local[2]
+            ground = self._z_ground if self._z_ground is not None else z_now + self._altitude(z_now)
+            self._z_target = ground - altitude
+
+    def _descend(self, timeout: float) -> None:
+        """Descend in OFFBOARD at the xy where the landing began, down to the handover altitude
+        (:mod:`mission.landing`: PX4's AUTO.LAND drifts 0.5 m off its landing point, OFFBOARD holds).
+
+        Best effort: where OFFBOARD is not available the caller's AUTO.LAND does the whole landing.
+        """
+        s = self.state()
+        if not DESCENT.needed(s.altitude) or s.position is None or s.landed:
+            return
+        self._hold_here()
+        if s.mode != "OFFBOARD" or not self.streaming:
+            self._start_stream()
+            self.clock.sleep(1.2)  # PX4 accepts OFFBOARD only after > 1 s of setpoints
+            try:
+                self.set_mode(MODE_OFFBOARD, timeout=3.0)
+            except VehicleError as exc:
+                log.warning("%s: OFFBOARD for the descent refused (%s): landing in AUTO.LAND from %.1f m",
+                            self._name, exc, s.altitude)
+                return
+        log.info("%s: descending in OFFBOARD at [%.2f, %.2f] from %.1f m to %.1f m", self._name, *s.position,
+                 s.altitude, DESCENT.handover_m)
+        with self._lock:
+            start = self._altitude(self._z_target) if self._z_target is not None else s.altitude
+        if not fly_descent(self.clock, DESCENT, start, self._set_altitude, lambda: self.state().altitude,
+                           timeout):
+            log.warning("%s: descent not done in %g s (altitude %s): AUTO.LAND from here", self._name, timeout,
+                        self.state().altitude)
+
     def land(self, timeout: float) -> None:
+        self._descend(min(timeout, 20.0))
         self._hold_here()
         self.command(21, 0, 0, 0, math.nan, math.nan, math.nan, math.nan, timeout=min(timeout, 3.0))
         if not wait_until(self.clock, lambda: self.state().mode == "AUTO.LAND" or self.state().landed,

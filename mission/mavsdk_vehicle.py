@@ -36,6 +36,7 @@ import numpy as np
 
 from mission.clock import Clock, MonotonicClock, wait_until
 from mission.frame import LocalFrame, geodetic_to_enu, ned_to_region
+from mission.landing import DESCENT, fly_descent
 from mission.vehicle import (
     as_velocity,
     CaptureRecord,
@@ -529,7 +530,51 @@ class MavsdkVehicle(LocalFrame, Vehicle):
         if not wait_until(self.clock, lambda: self.state().mode == "AUTO.LOITER", timeout):
             raise VehicleTimeout(f"{self._name}: hold not seen (mode {self.state().mode})")
 
+    def _descend(self, timeout: float) -> None:
+        """Descend in OFFBOARD at the xy where the landing began, down to the handover altitude
+        (:mod:`mission.landing`: PX4's AUTO.LAND drifts 0.5 m off its landing point, OFFBOARD holds).
+
+        Best effort: where OFFBOARD is not available the caller's land action does the whole landing.
+        """
+        s = self.state()
+        if not DESCENT.needed(s.altitude) or s.position is None or s.landed:
+            return
+        xy = np.array(s.position, dtype=float)
+        first = self._submit_setpoint(xy, np.zeros(2))
+        if first is None:
+            return
+        if not self._offboard_active or s.mode != "OFFBOARD":
+            try:
+                self._call("descent setpoint", first, 5.0)
+                self.clock.sleep(1.2)  # PX4 wants > 1 s of stream before OFFBOARD
+                self._call("offboard start", self.offboard.start(), 5.0)
+                self._offboard_active = True
+            except VehicleError as exc:
+                log.warning("%s: OFFBOARD for the descent refused (%s): landing with the land action from %.1f m",
+                            self._name, exc, s.altitude)
+                return
+        else:
+            first.close()
+        log.info("%s: descending in OFFBOARD at [%.2f, %.2f] from %.1f m to %.1f m", self._name, *xy, s.altitude,
+                 DESCENT.handover_m)
+        with self._lock:
+            start = self._altitude(self._z_target) if self._z_target is not None else s.altitude
+
+        def set_altitude(alt: float) -> None:
+            with self._lock:
+                if self._local is None:
+                    return
+                z_now = self._local[2]
+                ground = self._z_ground if self._z_ground is not None else z_now + self._altitude(z_now)
+                self._z_target = ground - alt
+            self.set_setpoint(xy, np.zeros(2))  # MAVSDK streams the latest setpoint: give it the new z
+
+        if not fly_descent(self.clock, DESCENT, start, set_altitude, lambda: self.state().altitude, timeout):
+            log.warning("%s: descent not done in %g s (altitude %s): landing from here", self._name, timeout,
+                        self.state().altitude)
+
     def land(self, timeout: float) -> None:
+        self._descend(min(timeout, 20.0))
         self._hold_here()
         self._call("land", self.action.land(), 5.0)
         self._offboard_active = False
