@@ -50,7 +50,7 @@ class Measured:
 
     ``min_separation``: smallest horizontal distance between two vehicles at the same moment, while both are
     armed (in flight, from arming to the disarm after touchdown);
-    ``max_outside``: how far the furthest fix was outside Q (0 if always inside);
+    ``max_outside``: how far the furthest fix in flight (armed) was outside Q (0 if always inside);
     ``max_altitude_error``: the largest |altitude above the take-off point - target| while in OFFBOARD;
     ``offboard_s``: vehicle-seconds spent in OFFBOARD (summed over the vehicles); ``fixes``: GLOBAL_POSITION_INT heard per vehicle;
     ``closest``: when and where the smallest distance was seen (for a failure message).
@@ -174,7 +174,13 @@ def measure_tracks(tracks_in: list[Track], origin: tuple[float, float, float], v
     tracks = {tr.sysid: (np.array(tr.t), np.array(tr.lla), list(tr.modes)) for tr in tracks_in if tr.t}
     region = Region(np.asarray(vertices, dtype=float))
     enu = {k: geodetic_to_enu(lla[:, 0], lla[:, 1], lla[:, 2], origin) for k, (_, lla, _) in tracks.items()}
-    outside = max(float(max(0.0, region.signed_distance(e[:, :2]).max())) for e in enu.values())
+    # outside Q in flight only, as the separation: while armed.  A disarmed vehicle sits on the ground and its
+    # estimate wanders (0.8 m in 10 s after touchdown seen on PX4 SITL) without anything flying
+    outside = 0.0
+    for k, e in enu.items():
+        flying = _armed(tracks[k][2], tracks[k][0])
+        if flying.any():
+            outside = max(outside, float(max(0.0, region.signed_distance(e[flying, :2]).max())))
 
     # altitude above the take-off point: the AMSL altitude of the fixes before the first arming
     alt_err, offboard_s = 0.0, 0.0

@@ -37,8 +37,9 @@ def test_separation_counts_only_in_flight_and_is_measured_at_the_same_moment():
     assert abs(m.offboard_s - 2 * 5.0) < 0.2
 
 
-def test_outside_q_and_altitude_error_are_the_worst_seen():
-    a = track(1, lambda t: 6.4 if 5.0 <= t < 5.5 else 5.0, up=lambda t: 0.0 if t < 3 else 3.0 + (0.25 if t > 6 else 0))
+def test_outside_q_and_altitude_error_are_the_worst_seen_in_flight():
+    # 0.4 m out in flight; 0.9 m out on the ground after disarming (its estimate wanders there) does not count
+    a = track(1, lambda t: 6.4 if 5.0 <= t < 5.5 else (6.9 if t >= 9.5 else 5.0), up=lambda t: 0.0 if t < 3 else 3.0 + (0.25 if t > 6 else 0))
     b = track(2, lambda t: 1.0)
     m = measure_tracks([a, b], ORIGIN, SQUARE, 3.0)
     assert abs(m.max_outside - 0.4) < 0.01
