@@ -560,9 +560,29 @@ class MavlinkVehicle(LocalFrame, Vehicle):
         raise VehicleError(f"{self._name}: velocity control not started: {why}")
 
     def stop_velocity_control(self, timeout: float) -> None:
-        self.hold(timeout)
+        self._loiter(timeout)
+
+    def _hold_setpoint(self) -> bool:
+        """In OFFBOARD with the stream on: hold on the latest position setpoint, zero feed-forward (True)."""
+        if self.state().mode != "OFFBOARD" or not self.streaming:
+            return False
+        with self._lock:
+            pos, _ = self._setpoint
+            if pos is not None:
+                self._setpoint = (pos, np.zeros(2))
+        if pos is None:
+            self._hold_here()
+        return True
 
     def hold(self, timeout: float) -> None:
+        """Hold position.  In OFFBOARD: on the latest position setpoint (the supervisor's reference), staying in
+        OFFBOARD -- AUTO.LOITER brakes to a point ahead of a moving vehicle (1.8 m apart became 1.44 m on PX4
+        SITL) and tracks worse than OFFBOARD does; the stream goes on until the landing.  Otherwise AUTO.LOITER."""
+        if not self._hold_setpoint():
+            self._loiter(timeout)
+
+    def _loiter(self, timeout: float) -> None:
+        """AUTO.LOITER, then stop the stream."""
         # Keep the stream (holding here) until the autopilot confirms the hold: never OFFBOARD without a stream.
         self._hold_here()
         if self.state().mode != "AUTO.LOITER":
@@ -587,8 +607,8 @@ class MavlinkVehicle(LocalFrame, Vehicle):
         s = self.state()
         if not DESCENT.needed(s.altitude) or s.position is None or s.landed:
             return
-        self._hold_here()
-        if s.mode != "OFFBOARD" or not self.streaming:
+        if not self._hold_setpoint():  # not holding in OFFBOARD already: hold here, enter OFFBOARD
+            self._hold_here()
             self._start_stream()
             self.clock.sleep(1.2)  # PX4 accepts OFFBOARD only after > 1 s of setpoints
             try:
@@ -597,8 +617,8 @@ class MavlinkVehicle(LocalFrame, Vehicle):
                 log.warning("%s: OFFBOARD for the descent refused (%s): landing in AUTO.LAND from %.1f m",
                             self._name, exc, s.altitude)
                 return
-        log.info("%s: descending in OFFBOARD at [%.2f, %.2f] from %.1f m to %.1f m", self._name, *s.position,
-                 s.altitude, DESCENT.handover_m)
+        log.info("%s: descending in OFFBOARD from %.1f m to %.1f m, holding xy (at [%.2f, %.2f])", self._name,
+                 s.altitude, DESCENT.handover_m, *s.position)
         with self._lock:
             start = self._altitude(self._z_target) if self._z_target is not None else s.altitude
         if not fly_descent(self.clock, DESCENT, start, self._set_altitude, lambda: self.state().altitude,

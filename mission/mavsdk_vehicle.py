@@ -175,6 +175,7 @@ class MavsdkVehicle(LocalFrame, Vehicle):
         self._camera_warned = False
         self._latest: tuple[np.ndarray | None, np.ndarray] | None = None  # setpoint waiting for MAVSDK
         self._handing_over = False
+        self._last_position: np.ndarray | None = None  # of the latest position setpoint (what a hold keeps)
         self._battery: float | None = None
         self._texts: collections.deque[str] = collections.deque(maxlen=20)
         self._captures: dict[int, CaptureRecord] = {}
@@ -486,6 +487,8 @@ class MavsdkVehicle(LocalFrame, Vehicle):
         # 20 Hz on a loaded machine), and PX4 then flew to where a vehicle should have been a while ago.
         with self._lock:
             self._latest = (p, v)
+            if p is not None:
+                self._last_position = p
             if self._handing_over:
                 return
             self._handing_over = True
@@ -515,11 +518,27 @@ class MavsdkVehicle(LocalFrame, Vehicle):
         self.set_setpoint(self.state().position, np.zeros(2))
 
     def stop_velocity_control(self, timeout: float) -> None:
-        self.hold(timeout)
+        if self.system is not None:
+            self._loiter(timeout)
+
+    def _holding_offboard(self) -> bool:
+        return self._offboard_active and self.state().mode == "OFFBOARD"
 
     def hold(self, timeout: float) -> None:
+        """Hold position.  In OFFBOARD: on the latest position setpoint (the supervisor's reference), staying in
+        OFFBOARD, as the pymavlink backend does (AUTO.LOITER brakes to a point ahead of a moving vehicle);
+        MAVSDK goes on streaming it until the landing.  Otherwise HOLD (AUTO.LOITER)."""
         if self.system is None:
             return
+        if self._holding_offboard():
+            with self._lock:
+                p = self._last_position
+            self.set_setpoint(p if p is not None else self.state().position, np.zeros(2))
+            return
+        self._loiter(timeout)
+
+    def _loiter(self, timeout: float) -> None:
+        """HOLD (AUTO.LOITER); MAVSDK ends its stream."""
         self._hold_here()
         if self._offboard_active:
             # offboard.stop() switches to HOLD itself (DO_SET_MODE AUTO.LOITER) and ends the stream after
@@ -539,11 +558,14 @@ class MavsdkVehicle(LocalFrame, Vehicle):
         s = self.state()
         if not DESCENT.needed(s.altitude) or s.position is None or s.landed:
             return
-        xy = np.array(s.position, dtype=float)
+        holding = self._holding_offboard()
+        with self._lock:
+            held = self._last_position
+        xy = np.array(held if holding and held is not None else s.position, dtype=float)
         first = self._submit_setpoint(xy, np.zeros(2))
         if first is None:
             return
-        if not self._offboard_active or s.mode != "OFFBOARD":
+        if not holding:
             try:
                 self._call("descent setpoint", first, 5.0)
                 self.clock.sleep(1.2)  # PX4 wants > 1 s of stream before OFFBOARD
@@ -555,8 +577,8 @@ class MavsdkVehicle(LocalFrame, Vehicle):
                 return
         else:
             first.close()
-        log.info("%s: descending in OFFBOARD at [%.2f, %.2f] from %.1f m to %.1f m", self._name, *xy, s.altitude,
-                 DESCENT.handover_m)
+        log.info("%s: descending in OFFBOARD from %.1f m to %.1f m, holding xy at [%.2f, %.2f]", self._name,
+                 s.altitude, DESCENT.handover_m, *xy)
         with self._lock:
             start = self._altitude(self._z_target) if self._z_target is not None else s.altitude
 

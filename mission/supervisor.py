@@ -555,8 +555,7 @@ class Supervisor:
         self.converged_at = now
         self.phase = Phase.SETTLING
         self._settle_start = now
-        c.hold = list(active)
-        self.held = list(active)
+        self._hold_at_references(c, active)
         c.events.append(Event(now, f"converged after {t:.1f} s (references still for {tu.hold_s:g} s, every "
                                    f"vehicle still): holding", kind="converged"))
 
@@ -576,8 +575,7 @@ class Supervisor:
         self.phase = Phase.SETTLING
         self._settle_start = now
         self._capture_at = self.decision.capture_at
-        c.hold = list(active)
-        self.held = list(active)
+        self._hold_at_references(c, active)
         c.events.append(Event(now, f"converged after {t:.1f} s (agreed: the fleet was still for "
                                    f"{self.agreement.tuning.hold_s:g} s): holding, capturing at UTC "
                                    f"{self.decision.capture_utc:.2f}", kind="converged"))
@@ -689,13 +687,26 @@ class Supervisor:
         c.events.append(Event(now, f"still no capture from {', '.join(missing)}", "ERROR", "capture"))
         self._finish(c, now, Outcome.CONVERGED, "converged", [], None)
 
+    def _hold_at_references(self, c: Commands, names: Sequence[str]) -> None:
+        """Hold ``names``, each at its reference with zero feed-forward (a setpoint in the same step).
+
+        The references are what the filter kept apart; a vehicle still moving that is told to hold where it
+        is measured (PX4's AUTO.LOITER brakes to a stop point ahead of it) overshoots towards the others:
+        measured on PX4 SITL after a SIGINT mid-motion, two vehicles 1.8 m apart came within 1.44 m in
+        AUTO.LOITER.  The shell sends these setpoints before the hold, and the PX4 backends hold on them.
+        """
+        c.hold = list(names)
+        self.held = list(names)
+        for n in names:
+            if n in self.refs:
+                c.setpoints[n] = Setpoint(self.refs[n].copy(), np.zeros(2))
+
     def _finish(self, c: Commands, now: float, outcome: Outcome, reason: str, hold: list[str],
                 text: str | None, level: str = "INFO") -> Commands:
         self.phase = Phase.DONE
         self.outcome, self.reason = outcome, reason
         if self.converged_at is None and hold:
-            c.hold = list(hold)
-            self.held = list(hold)
+            self._hold_at_references(c, hold)
         c.outcome, c.reason = outcome, reason
         c.events.append(Event(now, text or reason, level, outcome.value))
         return c

@@ -338,7 +338,12 @@ class Vehicle(abc.ABC):
 
     @abc.abstractmethod
     def hold(self, timeout: float) -> None:
-        """Hold position in the air (idempotent): stops any velocity stream."""
+        """Hold position in the air (idempotent).
+
+        Under velocity control the PX4 backends hold on the latest position setpoint with zero feed-forward and
+        stay in OFFBOARD (their stream goes on until ``land``): PX4's AUTO.LOITER brakes to a point ahead of a
+        moving vehicle and tracks worse than OFFBOARD.  Otherwise the autopilot's hold mode; the stream stops.
+        """
 
     @abc.abstractmethod
     def land(self, timeout: float) -> None:

@@ -207,7 +207,7 @@ def test_setpoint_stream_never_pauses_when_the_controller_is_slow():
     for v in fleet.vehicles:
         modes = [m for _, m in v.mode_log]
         k = modes.index("OFFBOARD")
-        assert modes[k + 1] == "AUTO.LOITER", modes  # left only when told to hold
+        assert modes[k + 1] == "AUTO.LAND", modes  # left only for the landing (the hold is in OFFBOARD)
 
 
 @pytest.mark.slow

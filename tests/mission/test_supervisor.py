@@ -67,6 +67,7 @@ class Plant:
         self.captures = {n: 0 for n in self.names}
         self.has_camera = {n: True for n in self.names}
         self.pending: list[tuple[float, str]] = []
+        self.brake_s = 1.5  # AUTO.LOITER's stop point, seconds of the velocity ahead (PX4 SITL: 1.8 m -> 1.44 m)
 
     def apply(self, c, now: float) -> None:
         for n, sp in c.setpoints.items():
@@ -74,8 +75,12 @@ class Plant:
             self.ref[i], self.ff[i] = sp.position, sp.velocity
         for n in c.hold:
             i = self.names.index(n)
+            if n in c.setpoints:  # the PX4 backends hold in OFFBOARD on the setpoint given with the hold
+                self.ff[i] = np.zeros(2)
+                continue
+            # AUTO.LOITER: PX4 brakes (jerk-limited) to a stop point ahead of a moving vehicle
             self.mode[n] = "AUTO.LOITER"
-            self.ref[i], self.ff[i] = self.p[i], np.zeros(2)
+            self.ref[i], self.ff[i] = self.p[i] + self.brake_s * self.v[i], np.zeros(2)
         for n in c.capture:
             if self.has_camera[n]:
                 self.pending.append((now + 0.3, n))
@@ -226,6 +231,32 @@ def test_lagging_vehicles_keep_their_separation_on_measured_state():
     closest = []
     fly(sup, plant, seconds=30, script=lambda t, s, p: closest.append(float(np.linalg.norm(p.p[0] - p.p[1]))))
     assert min(closest) >= d_min - 0.1, min(closest)
+
+
+def test_a_stop_mid_motion_holds_each_vehicle_at_its_reference_not_where_its_momentum_takes_it():
+    """Root cause (PX4 SITL, SIGINT while the fleet spread out): told to hold where they were, two vehicles
+    1.8 m apart braked into each other to 1.44 m (AUTO.LOITER's stop point lies ahead of a moving vehicle).
+    The hold is given at the references, which the filter kept apart."""
+    d_min = 1.8
+    plant = Plant([[1.0, 3.0], [5.0, 3.05]], pos_noise=0.02, vel_noise=0.05, seed=1)
+    sup = Supervisor(GoTo([[5.0, 3.0], [1.0, 3.0]], gain=2.0), limits(d_min), Tuning(rate_hz=RATE))
+    closest = []
+
+    def script(t, s, p):
+        closest.append(float(np.linalg.norm(p.p[0] - p.p[1])))
+        if abs(t - 1.0) < 1e-9:  # closing in at 0.6 m/s each, 3.2 m apart, the references 2.8 m apart
+            s.request_stop()
+
+    log = fly(sup, plant, seconds=20, script=script)
+    c = log[-1][1]
+    assert log[-1][0] == pytest.approx(1.0)
+    assert sup.outcome is Outcome.ABORTED and sorted(c.hold) == plant.names
+    for _ in range(int(5 * RATE)):  # the vehicles come to rest where they hold
+        plant.advance(0.0, 1.0 / RATE)
+        closest.append(float(np.linalg.norm(plant.p[0] - plant.p[1])))
+    assert min(closest) >= d_min - 0.15, min(closest)
+    for n in plant.names:  # each held at its reference, standing still
+        assert np.allclose(c.setpoints[n].position, sup.refs[n]) and not c.setpoints[n].velocity.any()
 
 
 def test_stop_request_holds_everyone_and_aborts():

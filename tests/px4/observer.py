@@ -33,6 +33,7 @@ class Track:
     lla: list[tuple[float, float, float]] = field(default_factory=list)  # lat, lon degrees, alt m AMSL
     modes: list[tuple[float, str, bool]] = field(default_factory=list)  # (t, PX4 mode, armed) per heartbeat
     addr: tuple[str, int] | None = None
+    vz: list[float] = field(default_factory=list)  # m/s, down (GLOBAL_POSITION_INT.vz)
 
 
 def px4_mode(custom_mode: int) -> str:
@@ -51,7 +52,8 @@ class Measured:
     ``min_separation``: smallest horizontal distance between two vehicles at the same moment, while both are
     armed (in flight, from arming to the disarm after touchdown);
     ``max_outside``: how far the furthest fix in flight (armed) was outside Q (0 if always inside);
-    ``max_altitude_error``: the largest |altitude above the take-off point - target| while in OFFBOARD;
+    ``max_altitude_error``: the largest |altitude above the take-off point - target| in the coverage phase: in
+    OFFBOARD, until the landing descent (flown in OFFBOARD) starts;
     ``offboard_s``: vehicle-seconds spent in OFFBOARD (summed over the vehicles); ``fixes``: GLOBAL_POSITION_INT heard per vehicle;
     ``closest``: when and where the smallest distance was seen (for a failure message).
     """
@@ -132,6 +134,7 @@ class Observer:
             if t == "GLOBAL_POSITION_INT":
                 tr.t.append(now)
                 tr.lla.append((m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3))
+                tr.vz.append(m.vz * 1e-2)
             elif t == "HEARTBEAT" and m.autopilot == mavlink.MAV_AUTOPILOT_PX4:
                 tr.modes.append((now, px4_mode(m.custom_mode), bool(m.base_mode & 128)))
 
@@ -163,7 +166,7 @@ class Observer:
                 sysids: list[int] | None = None) -> Measured:
         """The :class:`Measured` of the flight so far (region frame about ``origin``, Q = ``vertices``)."""
         with self._lock:
-            tracks = [Track(tr.sysid, list(tr.t), list(tr.lla), list(tr.modes)) for tr in self.tracks.values()
+            tracks = [Track(tr.sysid, list(tr.t), list(tr.lla), list(tr.modes), vz=list(tr.vz)) for tr in self.tracks.values()
                       if sysids is None or tr.sysid in sysids]
         return measure_tracks(tracks, origin, vertices, altitude)
 
@@ -190,7 +193,11 @@ def measure_tracks(tracks_in: list[Track], origin: tuple[float, float, float], v
         if not len(ground):
             continue
         z0 = float(np.median(ground[-20:]))
+        # the coverage phase: OFFBOARD until the landing descent starts (covphoto descends in OFFBOARD)
         off = _in_mode(t, modes, "OFFBOARD")
+        vz = next(tr.vz for tr in tracks_in if tr.sysid == k)
+        if len(vz) == len(t):
+            off &= t < _descent_start(t, np.array(vz), off)
         if off.any():
             alt_err = max(alt_err, float(np.abs(lla[off, 2] - z0 - altitude).max()))
             offboard_s += float(np.sum(np.diff(t)[off[1:]]))
@@ -222,6 +229,18 @@ def measure_tracks(tracks_in: list[Track], origin: tuple[float, float, float], v
                 closest = (f"systems {keys[a]} and {keys[b]} at t={grid[j] - t_first:.1f} s, at "
                            f"{np.round(pa[j], 2).tolist()} / {np.round(pb[j], 2).tolist()}, modes {modes}")
     return Measured(sep, outside, alt_err, offboard_s, {k: len(v[0]) for k, v in tracks.items()}, closest)
+
+
+def _descent_start(t: np.ndarray, vz: np.ndarray, off: np.ndarray, rate: float = 0.4, window: float = 1.0) -> float:
+    """Time of the first OFFBOARD fix from which the vehicle sank faster than ``rate`` m/s on average over the
+    next ``window`` s (inf if never): where a landing flown in OFFBOARD begins."""
+    c = np.concatenate([[0.0], np.cumsum(vz)])
+    end = np.searchsorted(t, t + window)
+    n = end - np.arange(len(t))
+    mean = np.where(n > 0, (c[end] - c[np.arange(len(t))]) / np.maximum(n, 1), 0.0)
+    full = t + window <= t[-1]
+    hit = np.flatnonzero(off & full & (mean > rate))
+    return float(t[hit[0]]) if len(hit) else float("inf")
 
 
 def _mode_at(modes: list[tuple[float, str, bool]], t: float) -> str:

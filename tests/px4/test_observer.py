@@ -23,6 +23,7 @@ def track(sysid: int, east, north=lambda t: 1.0, up=lambda t: 0.0 if t < 3 else 
     for t in T:
         lat, lon, alt = enu_to_geodetic(np.array([east(t), north(t), up(t)]), ORIGIN)
         tr.lla.append((float(lat), float(lon), float(alt)))
+        tr.vz.append(-(up(t + 0.05) - up(t - 0.05)) / 0.1)
     return tr
 
 
@@ -44,3 +45,12 @@ def test_outside_q_and_altitude_error_are_the_worst_seen_in_flight():
     m = measure_tracks([a, b], ORIGIN, SQUARE, 3.0)
     assert abs(m.max_outside - 0.4) < 0.01
     assert abs(m.max_altitude_error - 0.25) < 0.01
+
+
+def test_altitude_error_ends_where_the_landing_descent_in_offboard_begins():
+    # in OFFBOARD: 0.2 m high at t 4-5 (counted), then from t 6 a 0.7 m/s descent (the landing, not counted)
+    a = track(1, lambda t: 2.0, up=lambda t: 0.0 if t < 3 else (3.2 if 4 <= t < 5 else
+                                                                 (3.0 if t < 6 else max(0.5, 3.0 - 0.7 * (t - 6)))))
+    b = track(2, lambda t: 5.0)
+    m = measure_tracks([a, b], ORIGIN, SQUARE, 3.0)
+    assert abs(m.max_altitude_error - 0.2) < 0.01, m
