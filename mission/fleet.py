@@ -254,14 +254,14 @@ class Fleet:
                 outcome, reason = Outcome.FAILED, cameras.refuse
                 log.error("mission: %s", reason)
             elif not self.stop.is_set():
-                # every vehicle holds in position (AUTO.LOITER) until the whole fleet is up: a vehicle in
-                # zero-velocity OFFBOARD drifts metres while the others are still climbing
-                parallel(lambda r: r.take_off(), ok)
-                up = [r for r in ok if r.step == Step.HOLDING]
-                if not self.stop.is_set() and len(up) >= 2:
-                    log.info("mission: %d vehicle(s) up and holding: starting velocity control together", len(up))
-                    parallel(lambda r: r.start_offboard(), up)
+                # every vehicle holds in position until the whole fleet is up: each enters OFFBOARD as soon as
+                # it is up, on a position setpoint at its take-off point's xy (PX4's AUTO.LOITER after the
+                # take-off drifted 0.5-0.65 m off its target; a zero-velocity OFFBOARD drifts metres)
+                parallel(lambda r: r.take_off() and not self.stop.is_set() and r.start_offboard(), ok)
                 flying = [r for r in self.runners if r.step == Step.FLYING]
+                if flying:
+                    log.info("mission: %d vehicle(s) up, holding their take-off points in OFFBOARD: starting the "
+                             "coverage together", len(flying))
                 if self.stop.is_set():
                     outcome, reason = Outcome.ABORTED, "interrupted"
                 elif len(flying) < 2:

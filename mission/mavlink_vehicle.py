@@ -72,6 +72,7 @@ MSG_CAMERA_INFORMATION = 259
 PREARM_CHECK = 0x10000000  # MAV_SYS_STATUS_PREARM_CHECK: PX4 sets it in SYS_STATUS health only
 TAKEOFF_TOLERANCE_M = 0.2  # PX4 ends its take-off within NAV_MC_ALT_RAD; its z estimate is noisy by ~0.1 m
 HOME_FALLBACK_S = 3.0  # wait this long for GPS_GLOBAL_ORIGIN before tying the frame through HOME_POSITION
+TAKEOFF_XY_HOLD_M = 1.5  # OFFBOARD after the take-off holds the take-off point's xy if the vehicle is this close
 ARM_RETRY_S = 1.0  # pause between arming attempts that PX4 TEMPORARILY_REJECTED
 
 _RESULTS = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED",
@@ -186,6 +187,7 @@ class MavlinkVehicle(LocalFrame, Vehicle):
         self._offset_cache: np.ndarray | None = None
         self._z_ground: float | None = None  # local z of the take-off point (on the ground; frozen when armed)
         self._z_target: float | None = None  # local z the setpoints hold (take-off point - take-off altitude)
+        self._takeoff_xy: np.ndarray | None = None  # region xy of our last take-off, until OFFBOARD holds it
         self._ready: bool | None = None
         self._camera: bool | None = None
         self._camera_seen = False
@@ -460,8 +462,17 @@ class MavlinkVehicle(LocalFrame, Vehicle):
         with self._lock:
             z0 = self._z_ground if self._z_ground is not None else (self._local[2] if self._local else 0.0)
             self._z_target = z0 - altitude
+        here = self.state().position
         nan = math.nan
         self.command(22, nan, 0, 0, nan, nan, nan, nan, timeout=min(timeout, 3.0))
+        if here is not None:
+            # stream the take-off point's xy from now on (PX4 ignores it outside OFFBOARD), so that OFFBOARD can
+            # start the moment the vehicle is up: PX4's AUTO.LOITER after the take-off drifted 0.5-0.65 m off
+            # its own target (two neighbours 2 m apart came within 0.8 m of each other on PX4 SITL)
+            self.set_setpoint(here, np.zeros(2))
+            with self._lock:
+                self._takeoff_xy = np.array(here, dtype=float)
+            self._start_stream()
 
         def up() -> bool:
             s = self.state()
@@ -529,11 +540,19 @@ class MavlinkVehicle(LocalFrame, Vehicle):
         self.set_setpoint(s.position, np.zeros(2))
 
     def start_velocity_control(self, timeout: float) -> None:
-        # Enter OFFBOARD holding the current position, not on zero velocity (which drifts on PX4)
-        self._hold_here()
+        # Enter OFFBOARD on a position setpoint, not on zero velocity (which drifts on PX4): the take-off point's
+        # xy right after our take-off (PX4's take-off and AUTO.LOITER swing 0.4-0.8 m off it), else here
+        with self._lock:
+            xy, self._takeoff_xy = self._takeoff_xy, None
+        s = self.state()
+        if xy is not None and s.position is not None and np.linalg.norm(s.position - xy) < TAKEOFF_XY_HOLD_M:
+            self.set_setpoint(xy, np.zeros(2))
+        else:
+            self._hold_here()
+        streaming = self.streaming
         self._start_stream()
-        # PX4 accepts OFFBOARD only after > 1 s of setpoints at > 2 Hz
-        self.clock.sleep(1.2)
+        if not streaming:  # PX4 accepts OFFBOARD only after > 1 s of setpoints at > 2 Hz
+            self.clock.sleep(1.2)
         deadline = self.clock.now() + timeout
         attempt = 0
         while True:

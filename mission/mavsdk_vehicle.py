@@ -53,6 +53,7 @@ log = logging.getLogger(__name__)
 
 CAMERA_COMPONENT = 100
 TAKEOFF_TOLERANCE_M = 0.2
+TAKEOFF_XY_HOLD_M = 1.5  # as mission.mavlink_vehicle
 ARM_RETRY_S = 1.0
 HOME_FALLBACK_S = 3.0
 
@@ -176,6 +177,7 @@ class MavsdkVehicle(LocalFrame, Vehicle):
         self._latest: tuple[np.ndarray | None, np.ndarray] | None = None  # setpoint waiting for MAVSDK
         self._handing_over = False
         self._last_position: np.ndarray | None = None  # of the latest position setpoint (what a hold keeps)
+        self._takeoff_xy: np.ndarray | None = None  # region xy of our last take-off, until OFFBOARD holds it
         self._battery: float | None = None
         self._texts: collections.deque[str] = collections.deque(maxlen=20)
         self._captures: dict[int, CaptureRecord] = {}
@@ -401,6 +403,9 @@ class MavsdkVehicle(LocalFrame, Vehicle):
         with self._lock:
             z0 = self._z_ground if self._z_ground is not None else (self._local[2] if self._local else 0.0)
             self._z_target = z0 - altitude
+        here = self.state().position
+        with self._lock:  # OFFBOARD after the take-off holds this xy (see mission.mavlink_vehicle.takeoff)
+            self._takeoff_xy = None if here is None else np.array(here, dtype=float)
         self._call("set take-off altitude", self.action.set_takeoff_altitude(float(altitude)), 5.0)
         self._call("take-off", self.action.takeoff(), 5.0)
 
@@ -448,8 +453,17 @@ class MavsdkVehicle(LocalFrame, Vehicle):
         return self._position_velocity_ned(ned, v)
 
     def start_velocity_control(self, timeout: float) -> None:
-        # Enter OFFBOARD holding the current position, not on zero velocity (which drifts on PX4)
-        first = self._submit_setpoint(self.state().position, np.zeros(2))
+        # Enter OFFBOARD on a position setpoint, not on zero velocity (which drifts on PX4): the take-off point's
+        # xy right after our take-off (PX4's take-off and AUTO.LOITER swing 0.4-0.8 m off it), else here
+        with self._lock:
+            xy, self._takeoff_xy = self._takeoff_xy, None
+        here = self.state().position
+        if xy is None or here is None or np.linalg.norm(here - xy) >= TAKEOFF_XY_HOLD_M:
+            xy = here
+        if xy is not None:
+            with self._lock:
+                self._last_position = np.array(xy, dtype=float)
+        first = self._submit_setpoint(xy, np.zeros(2))
         if first is None:
             raise VehicleError(f"{self._name}: no position to hold: velocity control not started")
         self._call("first setpoint", first, 5.0)
