@@ -1,4 +1,12 @@
-"""Landing on position setpoints: descend at the held xy, hand over to the autopilot's land mode near the ground.
+"""Take-off and landing on position setpoints, where PX4's own AUTO modes drift.
+
+Take-off: the vehicle enters OFFBOARD the moment it is up, on a position setpoint at its take-off point's xy
+(:func:`entry_hold_xy`), and holds there until the whole fleet is up.  Measured on PX4 SITL (SIH, loaded
+2-core machine): after AUTO.TAKEOFF, AUTO.LOITER drifted 0.5-0.65 m off its own target at about 0.3 m/s, and
+two neighbours whose homes are 2 m apart came within 0.80 m of each other; OFFBOARD on a position setpoint
+tracks within 0.1-0.3 m.
+
+Landing: descend at the held xy, hand over to the autopilot's land mode near the ground.
 
 Why not the autopilot's land mode from the hold altitude: on PX4 SITL (SIH) AUTO.LAND tracks its own
 horizontal target poorly -- measured from PX4's own POSITION_TARGET_LOCAL_NED against LOCAL_POSITION_NED and
@@ -17,6 +25,8 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+
+import numpy as np
 
 from mission.clock import Clock
 
@@ -92,6 +102,16 @@ def fly_descent(clock: Clock, descent: Descent, start_alt: float, set_altitude: 
         if elapsed >= timeout:
             return False
         clock.sleep(descent.period_s)
+
+
+def entry_hold_xy(takeoff_xy: np.ndarray | None, here: np.ndarray | None, within: float = 1.5) -> np.ndarray | None:
+    """Where a vehicle entering OFFBOARD should hold: its take-off point's xy right after our take-off (PX4's
+    take-off and AUTO.LOITER carry it 0.4-0.8 m off it, and the take-off points are where the fleet is known
+    to be apart), unless it is further than ``within`` from there (then, and without a take-off, ``here``)."""
+    if takeoff_xy is None or here is None:
+        return None if here is None else np.asarray(here, dtype=float)
+    t, h = np.asarray(takeoff_xy, dtype=float), np.asarray(here, dtype=float)
+    return t if float(np.linalg.norm(h - t)) < within else h
 
 
 #: The descent both PX4 backends fly.

@@ -36,7 +36,7 @@ import numpy as np
 
 from mission.clock import Clock, MonotonicClock, wait_until
 from mission.frame import LocalFrame, ned_to_region
-from mission.landing import DESCENT, fly_descent
+from mission.landing import DESCENT, entry_hold_xy, fly_descent
 from mission.link import MavLink
 from mission.vehicle import (
     as_velocity,
@@ -72,7 +72,6 @@ MSG_CAMERA_INFORMATION = 259
 PREARM_CHECK = 0x10000000  # MAV_SYS_STATUS_PREARM_CHECK: PX4 sets it in SYS_STATUS health only
 TAKEOFF_TOLERANCE_M = 0.2  # PX4 ends its take-off within NAV_MC_ALT_RAD; its z estimate is noisy by ~0.1 m
 HOME_FALLBACK_S = 3.0  # wait this long for GPS_GLOBAL_ORIGIN before tying the frame through HOME_POSITION
-TAKEOFF_XY_HOLD_M = 1.5  # OFFBOARD after the take-off holds the take-off point's xy if the vehicle is this close
 ARM_RETRY_S = 1.0  # pause between arming attempts that PX4 TEMPORARILY_REJECTED
 
 _RESULTS = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED",
@@ -544,11 +543,8 @@ class MavlinkVehicle(LocalFrame, Vehicle):
         # xy right after our take-off (PX4's take-off and AUTO.LOITER swing 0.4-0.8 m off it), else here
         with self._lock:
             xy, self._takeoff_xy = self._takeoff_xy, None
-        s = self.state()
-        if xy is not None and s.position is not None and np.linalg.norm(s.position - xy) < TAKEOFF_XY_HOLD_M:
-            self.set_setpoint(xy, np.zeros(2))
-        else:
-            self._hold_here()
+        xy = entry_hold_xy(xy, self.state().position)
+        self.set_setpoint(xy, np.zeros(2))  # None (no position yet): z held, xy velocity zero
         streaming = self.streaming
         self._start_stream()
         if not streaming:  # PX4 accepts OFFBOARD only after > 1 s of setpoints at > 2 Hz

@@ -36,7 +36,7 @@ import numpy as np
 
 from mission.clock import Clock, MonotonicClock, wait_until
 from mission.frame import LocalFrame, geodetic_to_enu, ned_to_region
-from mission.landing import DESCENT, fly_descent
+from mission.landing import DESCENT, entry_hold_xy, fly_descent
 from mission.vehicle import (
     as_velocity,
     CaptureRecord,
@@ -53,7 +53,6 @@ log = logging.getLogger(__name__)
 
 CAMERA_COMPONENT = 100
 TAKEOFF_TOLERANCE_M = 0.2
-TAKEOFF_XY_HOLD_M = 1.5  # as mission.mavlink_vehicle
 ARM_RETRY_S = 1.0
 HOME_FALLBACK_S = 3.0
 
@@ -457,9 +456,7 @@ class MavsdkVehicle(LocalFrame, Vehicle):
         # xy right after our take-off (PX4's take-off and AUTO.LOITER swing 0.4-0.8 m off it), else here
         with self._lock:
             xy, self._takeoff_xy = self._takeoff_xy, None
-        here = self.state().position
-        if xy is None or here is None or np.linalg.norm(here - xy) >= TAKEOFF_XY_HOLD_M:
-            xy = here
+        xy = entry_hold_xy(xy, self.state().position)
         if xy is not None:
             with self._lock:
                 self._last_position = np.array(xy, dtype=float)

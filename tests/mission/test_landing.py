@@ -8,9 +8,10 @@ near the ground (:mod:`mission.landing`).
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
-from mission.landing import DESCENT, Descent, fly_descent
+from mission.landing import DESCENT, Descent, entry_hold_xy, fly_descent
 
 
 class SleepyClock:
@@ -84,3 +85,16 @@ def test_a_vehicle_already_low_needs_no_descent():
     assert not DESCENT.needed(DESCENT.handover_m + 0.1)
     assert not DESCENT.needed(None)
     assert DESCENT.needed(3.0)
+
+
+def test_offboard_after_the_take_off_holds_the_take_off_point_not_where_the_drift_took_the_vehicle():
+    """Root cause (PX4 SITL): after AUTO.TAKEOFF, AUTO.LOITER drifted vehicles 0.5-0.65 m off their own target;
+    two neighbours 2 m apart were 0.80 m apart when OFFBOARD began holding them 'here'."""
+    homes = np.array([[1.5, 1.5], [3.5, 1.5]])
+    drifted = homes + np.array([[0.65, -0.1], [-0.55, 0.0]])  # as measured
+    held = np.array([entry_hold_xy(h, d) for h, d in zip(homes, drifted)])
+    assert np.linalg.norm(held[0] - held[1]) == pytest.approx(2.0)  # back where the fleet is known to be apart
+    # far from its take-off point (flown elsewhere since, or a take-off we did not do): hold where it is
+    assert np.allclose(entry_hold_xy(homes[0], homes[0] + [2.0, 0.0]), homes[0] + [2.0, 0.0])
+    assert np.allclose(entry_hold_xy(None, homes[1]), homes[1])
+    assert entry_hold_xy(homes[0], None) is None
