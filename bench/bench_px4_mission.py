@@ -2,7 +2,7 @@
 
 The mission is ``mission/examples/px4_sitl.toml`` (a 6 m square, r = 2 m, altitude 3 m, minimum separation
 1.0 m plus a 0.8 m margin, 1 m/s), flown by the real CLI (``covphoto fly ... --json`` in a subprocess) from
-the same start positions on both targets: PX4 SITL's homes, 2 m apart along east, the first 1.5 m east and
+the same start positions on both targets: PX4 SITL's homes, 3 m apart, two per row, the first 1.5 m east and
 north of the origin.  For each run:
 
 - ``converge s``: seconds of the coverage phase until convergence (``flight_s``; "-" when it did not converge);
@@ -39,11 +39,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT / "tests" / "px4"))
 
-from px4_flying import MISSION, Flight, fly, px4_target  # noqa: E402
+from px4_flying import FLEET, HOMES as _HOMES, MISSION, Flight, fly, px4_target  # noqa: E402
 from px4sitl import Px4Sitl, px4_dir, skip_reason  # noqa: E402
 
-#: PX4 SITL's start positions in the region frame (start.sh: SPACING 2, OFFSET_E = OFFSET_N = 1.5).
-HOMES = np.array([[1.5, 1.5], [3.5, 1.5], [5.5, 1.5]])
+#: PX4 SITL's start positions in the region frame (start.sh: SPACING 3, PER_ROW 2, OFFSET_E = OFFSET_N = 1.5).
+HOMES = np.array(_HOMES)
 
 
 def fly_emulator(backend: str) -> Flight:
@@ -57,7 +57,7 @@ def fly_emulator(backend: str) -> Flight:
 
 
 def fly_px4(backend: str) -> Flight:
-    with Px4Sitl(len(HOMES)) as px4:
+    with Px4Sitl(len(HOMES), **FLEET) as px4:
         return fly(px4_target(px4), backend)
 
 

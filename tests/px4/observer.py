@@ -53,7 +53,7 @@ class Measured:
     armed (in flight, from arming to the disarm after touchdown);
     ``max_outside``: how far the furthest fix in flight (armed) was outside Q (0 if always inside);
     ``max_altitude_error``: the largest |altitude above the take-off point - target| in the coverage phase: in
-    OFFBOARD, until the landing descent (flown in OFFBOARD) starts;
+    OFFBOARD, from when every vehicle is in OFFBOARD until the landing descent (flown in OFFBOARD) starts;
     ``offboard_s``: vehicle-seconds spent in OFFBOARD (summed over the vehicles); ``fixes``: GLOBAL_POSITION_INT heard per vehicle;
     ``closest``: when and where the smallest distance was seen (for a failure message).
     """
@@ -187,6 +187,10 @@ def measure_tracks(tracks_in: list[Track], origin: tuple[float, float, float], v
 
     # altitude above the take-off point: the AMSL altitude of the fixes before the first arming
     alt_err, offboard_s = 0.0, 0.0
+    # the coverage phase begins once every vehicle is in OFFBOARD (each enters it as soon as it is up and holds
+    # its take-off point there until the last one is up)
+    firsts = [t[_in_mode(t, modes, "OFFBOARD")] for t, _, modes in tracks.values()]
+    all_in = max((float(f[0]) for f in firsts if len(f)), default=float("inf"))
     for k, (t, lla, modes) in tracks.items():
         armed_at = next((tm for tm, _, armed in modes if armed), None)
         ground = lla[t < armed_at, 2] if armed_at is not None else lla[:, 2]
@@ -199,8 +203,10 @@ def measure_tracks(tracks_in: list[Track], origin: tuple[float, float, float], v
         if len(vz) == len(t):
             off &= t < _descent_start(t, np.array(vz), off)
         if off.any():
-            alt_err = max(alt_err, float(np.abs(lla[off, 2] - z0 - altitude).max()))
             offboard_s += float(np.sum(np.diff(t)[off[1:]]))
+        off &= t >= all_in
+        if off.any():
+            alt_err = max(alt_err, float(np.abs(lla[off, 2] - z0 - altitude).max()))
 
     # pairwise distance on a common 20 Hz grid, each vehicle only inside the span it was heard
     sep, closest = float("inf"), ""

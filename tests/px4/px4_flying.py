@@ -22,6 +22,9 @@ from observer import Measured, Observer  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 MISSION = ROOT / "mission" / "examples" / "px4_sitl.toml"
+#: The PX4 SITL fleet the mission is for (start.sh's home grid): homes 3 m apart, two per row, from (1.5, 1.5).
+FLEET = dict(spacing=3.0, per_row=2)
+HOMES = [[1.5, 1.5], [4.5, 1.5], [1.5, 4.5]]
 
 
 @dataclass

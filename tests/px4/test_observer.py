@@ -47,10 +47,13 @@ def test_outside_q_and_altitude_error_are_the_worst_seen_in_flight():
     assert abs(m.max_altitude_error - 0.25) < 0.01
 
 
-def test_altitude_error_ends_where_the_landing_descent_in_offboard_begins():
-    # in OFFBOARD: 0.2 m high at t 4-5 (counted), then from t 6 a 0.7 m/s descent (the landing, not counted)
-    a = track(1, lambda t: 2.0, up=lambda t: 0.0 if t < 3 else (3.2 if 4 <= t < 5 else
+def test_altitude_error_is_measured_from_all_in_offboard_to_where_the_landing_descent_begins():
+    # in OFFBOARD: 0.2 m high at t 4-5 (counted), then from t 6 a 0.7 m/s descent (the landing, not counted);
+    # before t 3.5 the other vehicle is not in OFFBOARD yet: 0.6 m low there is the end of the climb
+    a = track(1, lambda t: 2.0, up=lambda t: 0.0 if t < 3 else (2.4 if t < 3.5 else 3.2 if 4 <= t < 5 else
                                                                  (3.0 if t < 6 else max(0.5, 3.0 - 0.7 * (t - 6)))))
     b = track(2, lambda t: 5.0)
+    b.modes = [(0.0, "AUTO.LOITER", False), (3.0, "AUTO.LOITER", True), (3.5, "OFFBOARD", True),
+               (8.0, "AUTO.LAND", True), (9.0, "AUTO.LOITER", False)]
     m = measure_tracks([a, b], ORIGIN, SQUARE, 3.0)
     assert abs(m.max_altitude_error - 0.2) < 0.01, m

@@ -2,8 +2,8 @@
 
 Each test starts three PX4 SIH instances (the ``px4_sitl`` fixture, one fleet at a time on the machine),
 flies ``mission/examples/px4_sitl.toml`` (6 m square, r = 2 m, altitude 3 m, minimum separation 1.0 m plus
-0.8 m margin, 1 m/s) with ``covphoto fly`` in a subprocess, and judges the flight from what the vehicles said
-about themselves on PX4's GCS link (:mod:`observer`), not from what covphoto reports.
+0.8 m margin, 1 m/s; homes 3 m apart) with ``covphoto fly`` in a subprocess, and judges the flight from what
+the vehicles said about themselves on PX4's GCS link (:mod:`observer`), not from what covphoto reports.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from px4_flying import MISSION, fly, grid_beaten, px4_target, summary, wait_in_log  # noqa: E402
+from px4_flying import FLEET, MISSION, fly, grid_beaten, px4_target, summary, wait_in_log  # noqa: E402
 
 from mission.config import load_mission  # noqa: E402
 
@@ -27,18 +27,10 @@ FENCE_TOLERANCE_M = 0.3  # the issue's bound: never more than 0.3 m outside Q
 ALTITUDE_TOLERANCE_M = 0.3
 
 
-def _separation_and_fence_or_known_gap(m) -> None:
-    """The issue's guarantee, checked last.  It is not yet held run after run on PX4 (issue 11 open: of the
-    last runs with the 0.8 m margin, one kill drill came 0.86 m close in OFFBOARD and one take-off drifted
-    0.82 m out of Q before OFFBOARD), so a breach is reported as an expected failure with the observer's
-    figures, never as a pass; every other check above stays a hard assertion."""
-    breaches = []
-    if m.min_separation < CFG.min_separation:
-        breaches.append(f"separation {m.min_separation:.2f} m < {CFG.min_separation} m ({m.closest})")
-    if m.max_outside > FENCE_TOLERANCE_M:
-        breaches.append(f"{m.max_outside:.2f} m outside Q")
-    if breaches:
-        pytest.xfail("issue 11 open, measured by the observer: " + "; ".join(breaches))
+def _separation_and_fence(m, why: str) -> None:
+    """The issue's guarantee, measured by the observer over the whole flight (in flight: while armed)."""
+    assert m.min_separation >= CFG.min_separation, f"separation {m.min_separation:.2f} m ({m.closest}); {why}"
+    assert m.max_outside <= FENCE_TOLERANCE_M, f"{m.max_outside:.2f} m outside Q; {why}"
 
 
 def _every_vehicle_down(out) -> bool:
@@ -47,7 +39,7 @@ def _every_vehicle_down(out) -> bool:
 
 @pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
 def test_three_px4_vehicles_converge_apart_inside_q_and_land(px4_sitl, backend):
-    px4 = px4_sitl(3)
+    px4 = px4_sitl(3, **FLEET)
     f = fly(px4_target(px4), backend)
     why = summary(f)
     assert f.out is not None, why
@@ -61,11 +53,11 @@ def test_three_px4_vehicles_converge_apart_inside_q_and_land(px4_sitl, backend):
     # PX4 SITL has no camera: auto capture warns once, by name, and sends nothing
     assert f.out["captures"] == [], why
     assert f.log.count("no MAVLink camera on sys1, sys2, sys3") == 1, why
-    _separation_and_fence_or_known_gap(m)
+    _separation_and_fence(m, why)
 
 
 def test_px4_kill_drill_drops_the_vehicle_reports_it_lost_and_the_rest_reconverge(px4_sitl):
-    px4 = px4_sitl(3)
+    px4 = px4_sitl(3, **FLEET)
 
     def kill_in_flight(proc, obs):
         head = wait_in_log(proc, "mission: t=", 120.0)  # the coverage loop runs
@@ -85,11 +77,11 @@ def test_px4_kill_drill_drops_the_vehicle_reports_it_lost_and_the_rest_reconverg
     for name in ("sys1", "sys2"):
         v = f.out["vehicles"][name]
         assert v["landed"] is True and v["armed"] is False, why
-    _separation_and_fence_or_known_gap(f.measured)
+    _separation_and_fence(f.measured, why)
 
 
 def test_px4_sigint_holds_and_lands_everyone(px4_sitl):
-    px4 = px4_sitl(3)
+    px4 = px4_sitl(3, **FLEET)
 
     def interrupt(proc, obs):
         head = wait_in_log(proc, "mission: t=", 120.0)
@@ -102,4 +94,4 @@ def test_px4_sigint_holds_and_lands_everyone(px4_sitl):
     assert f.out is not None, why
     assert f.out["converged"] is False and f.returncode == 130, why
     assert _every_vehicle_down(f.out), why
-    _separation_and_fence_or_known_gap(f.measured)
+    _separation_and_fence(f.measured, why)
