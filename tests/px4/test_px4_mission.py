@@ -29,6 +29,8 @@ ALTITUDE_TOLERANCE_M = 0.3
 
 def _separation_and_fence(m, why: str) -> None:
     """The issue's guarantee, measured by the observer over the whole flight (in flight: while armed)."""
+    print(f"observer: min separation {m.min_separation:.3f} m ({m.closest}), {m.max_outside:.3f} m outside Q, "
+          f"altitude error {m.max_altitude_error:.3f} m")  # the margins, in the report of a passing run (-rA)
     assert m.min_separation >= CFG.min_separation, f"separation {m.min_separation:.2f} m ({m.closest}); {why}"
     assert m.max_outside <= FENCE_TOLERANCE_M, f"{m.max_outside:.2f} m outside Q; {why}"
 
