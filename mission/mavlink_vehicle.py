@@ -614,24 +614,15 @@ class MavlinkVehicle(LocalFrame, Vehicle):
             self._z_target = ground - altitude
 
     def _descend(self, timeout: float) -> None:
-        """Descend in OFFBOARD at the xy where the landing began, down to the handover altitude
-        (:mod:`mission.landing`: PX4's AUTO.LAND drifts 0.5 m off its landing point, OFFBOARD holds).
+        """Descend in OFFBOARD at the held xy, down to the handover altitude (:mod:`mission.landing`: PX4's
+        AUTO.LAND drifts 0.5 m off its landing point, OFFBOARD holds).
 
-        Best effort: where OFFBOARD is not available the caller's AUTO.LAND does the whole landing.
+        Only for a vehicle we hold in OFFBOARD: one that left OFFBOARD (a failsafe, the pilot, a take-off that
+        failed) is not put back into it; AUTO.LAND does its whole landing.
         """
         s = self.state()
-        if not DESCENT.needed(s.altitude) or s.position is None or s.landed:
+        if not DESCENT.needed(s.altitude) or s.position is None or s.landed or not self._hold_setpoint():
             return
-        if not self._hold_setpoint():  # not holding in OFFBOARD already: hold here, enter OFFBOARD
-            self._hold_here()
-            self._start_stream()
-            self.clock.sleep(1.2)  # PX4 accepts OFFBOARD only after > 1 s of setpoints
-            try:
-                self.set_mode(MODE_OFFBOARD, timeout=3.0)
-            except VehicleError as exc:
-                log.warning("%s: OFFBOARD for the descent refused (%s): landing in AUTO.LAND from %.1f m",
-                            self._name, exc, s.altitude)
-                return
         log.info("%s: descending in OFFBOARD from %.1f m to %.1f m, holding xy (at [%.2f, %.2f])", self._name,
                  s.altitude, DESCENT.handover_m, *s.position)
         with self._lock:

@@ -561,33 +561,19 @@ class MavsdkVehicle(LocalFrame, Vehicle):
             raise VehicleTimeout(f"{self._name}: hold not seen (mode {self.state().mode})")
 
     def _descend(self, timeout: float) -> None:
-        """Descend in OFFBOARD at the xy where the landing began, down to the handover altitude
-        (:mod:`mission.landing`: PX4's AUTO.LAND drifts 0.5 m off its landing point, OFFBOARD holds).
+        """Descend in OFFBOARD at the held xy, down to the handover altitude (:mod:`mission.landing`: PX4's
+        AUTO.LAND drifts 0.5 m off its landing point, OFFBOARD holds).
 
-        Best effort: where OFFBOARD is not available the caller's land action does the whole landing.
+        Only for a vehicle we hold in OFFBOARD: one that left OFFBOARD (a failsafe, the pilot, a take-off that
+        failed) is not put back into it; the land action does its whole landing.
         """
         s = self.state()
-        if not DESCENT.needed(s.altitude) or s.position is None or s.landed:
+        if not DESCENT.needed(s.altitude) or s.position is None or s.landed or not self._holding_offboard():
             return
-        holding = self._holding_offboard()
         with self._lock:
             held = self._last_position
-        xy = np.array(held if holding and held is not None else s.position, dtype=float)
-        first = self._submit_setpoint(xy, np.zeros(2))
-        if first is None:
-            return
-        if not holding:
-            try:
-                self._call("descent setpoint", first, 5.0)
-                self.clock.sleep(1.2)  # PX4 wants > 1 s of stream before OFFBOARD
-                self._call("offboard start", self.offboard.start(), 5.0)
-                self._offboard_active = True
-            except VehicleError as exc:
-                log.warning("%s: OFFBOARD for the descent refused (%s): landing with the land action from %.1f m",
-                            self._name, exc, s.altitude)
-                return
-        else:
-            first.close()
+        xy = np.array(held if held is not None else s.position, dtype=float)
+        self.set_setpoint(xy, np.zeros(2))
         log.info("%s: descending in OFFBOARD from %.1f m to %.1f m, holding xy at [%.2f, %.2f]", self._name,
                  s.altitude, DESCENT.handover_m, *xy)
         with self._lock:

@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
+sys.path.insert(0, str(Path(__file__).parents[1] / "px4"))
+from px4_flying import FLEET  # noqa: E402
 from agents import capture_spread, fast_mission, min_pair_distance, run_agents  # noqa: E402
 
 TIMEOUT_S = 150.0
@@ -21,7 +23,7 @@ TIMEOUT_S = 150.0
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_three_agents_fly_px4_sitl_over_mavproxy(px4_sitl, mavproxy):
-    px4 = px4_sitl(3)
+    px4 = px4_sitl(3, **FLEET)  # homes 3 m apart: PX4's own take-off swings 0.4-1.3 m (README, PX4 SITL)
     cfg = fast_mission()
     run = run_agents([i.offboard_port for i in px4.instances], [i.sysid for i in px4.instances],
                      ",".join(str(x) for x in px4.origin), TIMEOUT_S, mavproxy=mavproxy)
