@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from covphoto import recording
-from mission.clock import Clock, MonotonicClock
+from mission.clock import Clock, MonotonicClock, wait_until
 from mission.config import MissionConfig
 from mission.controller import FleetController
 from mission.frame import geodetic_to_enu
@@ -39,6 +39,9 @@ from mission.supervisor import (AIRBORNE_M, HEARTBEAT_LOSS_S, Controller, Event,
 from mission.vehicle import CaptureRecord, Phase, Vehicle
 
 log = logging.getLogger("mission")
+
+AT_ALTITUDE_M = 0.1  # the coverage starts once every vehicle is this close to its altitude ...
+AT_ALTITUDE_WAIT_S = 5.0  # ... or after this long
 
 __all__ = ["AIRBORNE_M", "HEARTBEAT_LOSS_S", "Fleet", "FleetResult", "parallel", "region_positions_from_global"]
 
@@ -260,6 +263,10 @@ class Fleet:
                 parallel(lambda r: r.take_off() and not self.stop.is_set() and r.start_offboard(), ok)
                 flying = [r for r in self.runners if r.step == Step.FLYING]
                 if flying:
+                    # the last one up entered OFFBOARD within the take-off's tolerance (0.2 m) of its altitude:
+                    # let it finish the climb on its setpoint before the coverage (and the altitude hold) starts
+                    wait_until(self.clock, lambda: all(abs((r.vehicle.state().altitude or 0.0) - r.altitude)
+                                                       <= AT_ALTITUDE_M for r in flying), AT_ALTITUDE_WAIT_S)
                     log.info("mission: %d vehicle(s) up, holding their take-off points in OFFBOARD: starting the "
                              "coverage together", len(flying))
                 if self.stop.is_set():

@@ -238,15 +238,21 @@ def measure_tracks(tracks_in: list[Track], origin: tuple[float, float, float], v
 
 
 def _descent_start(t: np.ndarray, vz: np.ndarray, off: np.ndarray, rate: float = 0.4, window: float = 1.0) -> float:
-    """Time of the first OFFBOARD fix from which the vehicle sank faster than ``rate`` m/s on average over the
-    next ``window`` s (inf if never): where a landing flown in OFFBOARD begins."""
+    """Where a landing flown in OFFBOARD begins (inf if never): the first OFFBOARD fix from which the vehicle
+    sank faster than ``rate`` m/s on average over the next ``window`` s, taken back to where that sinking (above
+    0.15 m/s) began."""
     c = np.concatenate([[0.0], np.cumsum(vz)])
     end = np.searchsorted(t, t + window)
     n = end - np.arange(len(t))
     mean = np.where(n > 0, (c[end] - c[np.arange(len(t))]) / np.maximum(n, 1), 0.0)
     full = t + window <= t[-1]
     hit = np.flatnonzero(off & full & (mean > rate))
-    return float(t[hit[0]]) if len(hit) else float("inf")
+    if not len(hit):
+        return float("inf")
+    k = int(hit[0])
+    while k > 0 and off[k - 1] and vz[k - 1] > 0.15:  # back to where the sinking began
+        k -= 1
+    return float(t[k])
 
 
 def _mode_at(modes: list[tuple[float, str, bool]], t: float) -> str:
