@@ -6,16 +6,17 @@ Take-off: the vehicle enters OFFBOARD the moment it is up, on a position setpoin
 two neighbours whose homes are 2 m apart came within 0.80 m of each other; OFFBOARD on a position setpoint
 tracks within 0.1-0.3 m.
 
-Landing: descend at the held xy, hand over to the autopilot's land mode near the ground.
+Landing: descend at the held xy down to touchdown, then disarm.
 
-Why not the autopilot's land mode from the hold altitude: on PX4 SITL (SIH) AUTO.LAND tracks its own
-horizontal target poorly -- measured from PX4's own POSITION_TARGET_LOCAL_NED against LOCAL_POSITION_NED and
-SIH's ground truth, vehicles drifted 0.5-0.6 m off the landing point during a 3 m descent, and two vehicles
-1.8 m apart when the descent started came within 1.19-1.27 m of each other (three flights, both backends),
-while in OFFBOARD on position setpoints the same vehicles stayed within 0.1-0.3 m of their setpoints. So a
-landing is flown as an OFFBOARD descent: the xy setpoint stays where the vehicle was when the landing began,
-the altitude setpoint comes down at ``speed``, and only at ``handover_m`` above the take-off point does the
-autopilot's land mode take over (touchdown, land detection, disarm).
+Why not the autopilot's land mode: on PX4 SITL (SIH) AUTO.LAND tracks its own horizontal target poorly --
+measured from PX4's own POSITION_TARGET_LOCAL_NED against LOCAL_POSITION_NED and SIH's ground truth, vehicles
+drifted 0.5-0.6 m off the landing point during a 3 m descent, and two vehicles 1.8 m apart when the descent
+started came within 1.19-1.27 m of each other (three flights, both backends), while in OFFBOARD on position
+setpoints the same vehicles stayed within 0.1-0.3 m of their setpoints.  Handed to AUTO.LAND at 0.5 m, a
+loaded machine's land detector then took 4-12 s and two vehicles drifted 0.7-0.86 m in it (0.82 m apart,
+kill drill).  So the whole landing is flown in OFFBOARD: the xy setpoint stays where the vehicle was held,
+the altitude setpoint comes down to below the ground, PX4's land detector declares it landed, and the backend
+disarms at once (no seconds of estimate wander on the ground).
 
 :class:`Descent` is the schedule (pure); :func:`fly_descent` runs it on an injected clock with the backend's
 altitude setter and altitude reading, so tests drive it on a manual clock.
@@ -33,51 +34,57 @@ from mission.clock import Clock
 
 @dataclass(frozen=True)
 class Descent:
-    """The altitude schedule of a landing flown on position setpoints.
+    """The altitude schedule of a landing flown on position setpoints, down to touchdown.
+
+    The altitude setpoint comes down at ``speed`` to ``slow_m``, then at ``crawl`` (PX4's MPC_LAND_CRWL) to
+    ``floor_m`` below the take-off point, so that on the ground the position loop asks for less and less
+    thrust and PX4's land detector (which works in every mode) declares the vehicle landed; the backend then
+    disarms.  A vehicle not landed ``slack_s`` after the setpoint reached the floor is handed to the
+    autopilot's land mode.
 
     Attributes
     ----------
     speed : float
-        Descent rate of the altitude setpoint, m/s (PX4's MPC_LAND_SPEED default, 0.7).
-    handover_m : float
-        Altitude above the take-off point where the autopilot's land mode takes over, m.
-    reached_m : float
-        The handover happens once the measured altitude is within this of ``handover_m``.
+        Descent rate of the altitude setpoint above ``slow_m``, m/s (PX4's MPC_LAND_SPEED default, 0.7).
+    slow_m, crawl : float
+        Below ``slow_m`` (m above the take-off point) the setpoint comes down at ``crawl`` m/s.
+    floor_m : float
+        Where the setpoint stops, m (negative: below the take-off point).
     slack_s : float
-        ... or this long after the setpoint reached ``handover_m`` (a vehicle that lags or whose altitude
-        estimate sits high is handed over anyway: its land mode ends the landing).
+        Time allowed after the setpoint reached the floor for the land detector.
     period_s : float
         How often the setpoint is lowered.
     """
 
     speed: float = 0.7
-    handover_m: float = 0.5
-    reached_m: float = 0.15
-    slack_s: float = 3.0
+    slow_m: float = 0.5
+    crawl: float = 0.3
+    floor_m: float = -0.5
+    slack_s: float = 6.0
     period_s: float = 0.05
 
     def altitude(self, start_alt: float, elapsed: float) -> float:
         """The altitude setpoint ``elapsed`` seconds into a descent that began at ``start_alt``."""
-        return max(self.handover_m, start_alt - self.speed * max(elapsed, 0.0))
+        e = max(elapsed, 0.0)
+        fast = max(start_alt - self.slow_m, 0.0) / self.speed
+        if e <= fast:
+            return start_alt - self.speed * e
+        return max(self.floor_m, min(start_alt, self.slow_m) - self.crawl * (e - fast))
 
     def duration(self, start_alt: float) -> float:
-        """Seconds until the setpoint reaches the handover altitude."""
-        return max(start_alt - self.handover_m, 0.0) / self.speed
-
-    def handover(self, start_alt: float, elapsed: float, measured_alt: float | None) -> bool:
-        """True once the vehicle is low enough (or has had its time) for the land mode to take over."""
-        if measured_alt is not None and measured_alt <= self.handover_m + self.reached_m:
-            return True
-        return elapsed >= self.duration(start_alt) + self.slack_s
+        """Seconds until the setpoint reaches the floor."""
+        return (max(start_alt - self.slow_m, 0.0) / self.speed
+                + (min(start_alt, self.slow_m) - self.floor_m) / self.crawl)
 
     def needed(self, measured_alt: float | None) -> bool:
-        """Whether a vehicle at ``measured_alt`` is high enough for a descent on setpoints to be worth flying."""
-        return measured_alt is not None and measured_alt > self.handover_m + self.reached_m
+        """Whether a vehicle at ``measured_alt`` is in the air at all (else there is nothing to descend)."""
+        return measured_alt is not None and measured_alt > 0.1
 
 
 def fly_descent(clock: Clock, descent: Descent, start_alt: float, set_altitude: Callable[[float], None],
-                measured_altitude: Callable[[], float | None], timeout: float) -> bool:
-    """Lower the altitude setpoint on ``descent``'s schedule until the handover (True) or ``timeout`` (False).
+                landed: Callable[[], bool], timeout: float) -> bool:
+    """Lower the altitude setpoint on ``descent``'s schedule until ``landed()`` (True), or until the schedule's
+    time plus its slack or ``timeout`` ran out (False: hand the vehicle to the land mode).
 
     Parameters
     ----------
@@ -88,18 +95,19 @@ def fly_descent(clock: Clock, descent: Descent, start_alt: float, set_altitude: 
     set_altitude : callable
         ``set_altitude(alt)``: the backend's altitude setpoint, metres above the take-off point (the xy
         setpoint is the backend's business: it keeps the held xy).
-    measured_altitude : callable
-        The vehicle's measured altitude above its take-off point (None: unknown).
+    landed : callable
+        The autopilot's land detector says the vehicle is on the ground.
     timeout : float
         Seconds allowed.
     """
     t0 = clock.now()
+    limit = min(timeout, descent.duration(start_alt) + descent.slack_s)
     while True:
         elapsed = clock.now() - t0
         set_altitude(descent.altitude(start_alt, elapsed))
-        if descent.handover(start_alt, elapsed, measured_altitude()):
+        if landed():
             return True
-        if elapsed >= timeout:
+        if elapsed >= limit:
             return False
         clock.sleep(descent.period_s)
 

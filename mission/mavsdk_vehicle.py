@@ -560,22 +560,21 @@ class MavsdkVehicle(LocalFrame, Vehicle):
         if not wait_until(self.clock, lambda: self.state().mode == "AUTO.LOITER", timeout):
             raise VehicleTimeout(f"{self._name}: hold not seen (mode {self.state().mode})")
 
-    def _descend(self, timeout: float) -> None:
-        """Descend in OFFBOARD at the held xy, down to the handover altitude (:mod:`mission.landing`: PX4's
-        AUTO.LAND drifts 0.5 m off its landing point, OFFBOARD holds).
+    def _descend(self, timeout: float) -> bool:
+        """Land in OFFBOARD at the held xy (:mod:`mission.landing`: PX4's AUTO.LAND drifts 0.5-0.9 m), then
+        disarm; True once landed.  False (nothing done, or not landed in time): the caller's land action lands.
 
         Only for a vehicle we hold in OFFBOARD: one that left OFFBOARD (a failsafe, the pilot, a take-off that
         failed) is not put back into it; the land action does its whole landing.
         """
         s = self.state()
         if not DESCENT.needed(s.altitude) or s.position is None or s.landed or not self._holding_offboard():
-            return
+            return False
         with self._lock:
             held = self._last_position
         xy = np.array(held if held is not None else s.position, dtype=float)
         self.set_setpoint(xy, np.zeros(2))
-        log.info("%s: descending in OFFBOARD from %.1f m to %.1f m, holding xy at [%.2f, %.2f]", self._name,
-                 s.altitude, DESCENT.handover_m, *xy)
+        log.info("%s: landing in OFFBOARD from %.1f m, holding xy at [%.2f, %.2f]", self._name, s.altitude, *xy)
         with self._lock:
             start = self._altitude(self._z_target) if self._z_target is not None else s.altitude
 
@@ -588,12 +587,24 @@ class MavsdkVehicle(LocalFrame, Vehicle):
                 self._z_target = ground - alt
             self.set_setpoint(xy, np.zeros(2))  # MAVSDK streams the latest setpoint: give it the new z
 
-        if not fly_descent(self.clock, DESCENT, start, set_altitude, lambda: self.state().altitude, timeout):
-            log.warning("%s: descent not done in %g s (altitude %s): landing from here", self._name, timeout,
+        if not fly_descent(self.clock, DESCENT, start, set_altitude, lambda: self.state().landed, timeout):
+            log.warning("%s: not landed in OFFBOARD (altitude %s): land action from here", self._name,
                         self.state().altitude)
+            return False
+        try:  # on the ground: disarm now rather than after COM_DISARM_LAND of estimate wander
+            self._call("disarm", self.action.disarm(), 3.0)
+        except VehicleError as exc:
+            log.info("%s: disarm after touchdown not taken (%s): PX4 disarms by itself", self._name, exc)
+        try:
+            self._call("offboard stop", self.offboard.stop(), 3.0)
+        except VehicleError:
+            pass
+        self._offboard_active = False
+        return True
 
     def land(self, timeout: float) -> None:
-        self._descend(min(timeout, 20.0))
+        if self._descend(min(timeout, 30.0)):
+            return
         self._hold_here()
         self._call("land", self.action.land(), 5.0)
         self._offboard_active = False

@@ -1,9 +1,9 @@
 """The landing descent on a manual clock: a scripted vehicle follows its altitude setpoint with PX4's lag.
 
 Root cause this covers (PX4 SITL, observer-measured): AUTO.LAND from the 3 m hold drifted vehicles 0.5-0.6 m
-off their landing points and brought two of them from 1.8 m to 1.19 m apart; in OFFBOARD on position setpoints
-they stayed within 0.1-0.3 m.  So the landing is an OFFBOARD descent at the held xy, handed to AUTO.LAND only
-near the ground (:mod:`mission.landing`).
+off their landing points and brought two of them from 1.8 m to 1.19 m apart, and from 0.5 m, with the land
+detector slow on a loaded machine, 0.7-0.86 m (0.82 m apart); in OFFBOARD on position setpoints they stayed
+within 0.1-0.3 m.  So the whole landing is flown in OFFBOARD at the held xy (:mod:`mission.landing`).
 """
 
 from __future__ import annotations
@@ -30,59 +30,65 @@ class SleepyClock:
 
 
 class Climber:
-    """Altitude that follows its setpoint with a first-order lag (PX4's z loop, reduced)."""
+    """Altitude that follows its setpoint with a first-order lag (PX4's z loop, reduced), stopped by the ground;
+    a land detector that needs ``detect_s`` on the ground (None: never detects)."""
 
-    def __init__(self, alt: float, lag_s: float = 0.7, stuck_at: float | None = None) -> None:
-        self.alt, self.sp, self.lag_s, self.stuck_at = alt, alt, lag_s, stuck_at
+    def __init__(self, alt: float, lag_s: float = 0.7, detect_s: float | None = 1.5) -> None:
+        self.alt, self.sp, self.lag_s, self.detect_s = alt, alt, lag_s, detect_s
         self.setpoints: list[tuple[float, float]] = []
         self.clock: SleepyClock | None = None
+        self.on_ground_s = 0.0
 
     def set_altitude(self, a: float) -> None:
         self.sp = a
         self.setpoints.append((self.clock.now(), a))
 
     def advance(self, dt: float) -> None:
-        self.alt += (self.sp - self.alt) * min(1.0, dt / self.lag_s)
-        if self.stuck_at is not None:
-            self.alt = max(self.alt, self.stuck_at)
+        self.alt = max(0.0, self.alt + (self.sp - self.alt) * min(1.0, dt / self.lag_s))
+        self.on_ground_s = self.on_ground_s + dt if self.alt <= 0.0 else 0.0
+
+    def landed(self) -> bool:
+        return self.detect_s is not None and self.on_ground_s >= self.detect_s
 
 
-def _fly(v: Climber, descent: Descent = DESCENT, start: float = 3.0, timeout: float = 20.0):
+def _fly(v: Climber, descent: Descent = DESCENT, start: float = 3.0, timeout: float = 30.0):
     clock = SleepyClock(v.advance)
     v.clock = clock
-    done = fly_descent(clock, descent, start, v.set_altitude, lambda: v.alt, timeout)
+    done = fly_descent(clock, descent, start, v.set_altitude, v.landed, timeout)
     return done, clock.t
 
 
-def test_descent_comes_down_at_its_speed_and_hands_over_near_the_ground():
+def test_the_whole_landing_is_flown_on_setpoints_down_to_touchdown():
     v = Climber(3.0)
     done, t = _fly(v)
-    assert done
-    # handed over low (the land mode only does the last half metre), not at the hold altitude
-    assert v.alt <= DESCENT.handover_m + DESCENT.reached_m
-    # the setpoint never went below the handover altitude (touchdown is the land mode's job) ...
-    assert min(a for _, a in v.setpoints) == pytest.approx(DESCENT.handover_m)
-    # ... and came down at the descent speed, continuously (no step the position loop would jump at)
+    assert done and v.alt == 0.0  # landed by the land detector, never handed to the land mode
+    # the setpoint came down continuously, never faster than the descent speed (no step the position loop would
+    # jump at), and at the crawl speed over the last half metre, to below the ground (so that the thrust goes)
     steps = [(a1 - a0) / (t1 - t0) for (t0, a0), (t1, a1) in zip(v.setpoints, v.setpoints[1:]) if t1 > t0]
     assert min(steps) >= -DESCENT.speed - 1e-9
-    assert t == pytest.approx(DESCENT.duration(3.0) + 0.7 * 1.5, abs=1.2)  # the schedule plus about the lag
+    low = [(a1 - a0) / (t1 - t0) for (t0, a0), (t1, a1) in zip(v.setpoints, v.setpoints[1:])
+           if t1 > t0 and a0 < DESCENT.slow_m - 1e-6]
+    assert low and min(low) >= -DESCENT.crawl - 1e-9
+    assert min(a for _, a in v.setpoints) < 0.0
+    assert t < DESCENT.duration(3.0) + DESCENT.slack_s
 
 
-def test_a_vehicle_that_does_not_come_down_is_handed_over_after_the_slack():
-    v = Climber(3.0, stuck_at=1.5)  # its altitude estimate sits high
+def test_a_vehicle_the_land_detector_does_not_see_landed_is_handed_to_the_land_mode():
+    v = Climber(3.0, detect_s=None)
     done, t = _fly(v)
-    assert done and v.alt == pytest.approx(1.5)
+    assert not done
     assert t == pytest.approx(DESCENT.duration(3.0) + DESCENT.slack_s, abs=0.1)
+    assert v.setpoints[-1][1] == pytest.approx(DESCENT.floor_m)  # the setpoint stops at the floor
 
 
 def test_descent_times_out():
-    v = Climber(3.0, stuck_at=2.9)
-    done, t = _fly(v, Descent(slack_s=100.0), timeout=5.0)
+    v = Climber(3.0, detect_s=None)
+    done, t = _fly(v, timeout=5.0)
     assert not done and t == pytest.approx(5.0, abs=0.1)
 
 
-def test_a_vehicle_already_low_needs_no_descent():
-    assert not DESCENT.needed(DESCENT.handover_m + 0.1)
+def test_a_vehicle_on_the_ground_needs_no_descent():
+    assert not DESCENT.needed(0.05)
     assert not DESCENT.needed(None)
     assert DESCENT.needed(3.0)
 
