@@ -6,7 +6,7 @@ Take-off: the vehicle enters OFFBOARD the moment it is up, on a position setpoin
 two neighbours whose homes are 2 m apart came within 0.80 m of each other; OFFBOARD on a position setpoint
 tracks within 0.1-0.3 m.
 
-Landing: descend at the held xy down to touchdown, then disarm.
+Landing: descend at the held xy to a few centimetres, AUTO.LAND touches down, disarm at once.
 
 Why not the autopilot's land mode: on PX4 SITL (SIH) AUTO.LAND tracks its own horizontal target poorly --
 measured from PX4's own POSITION_TARGET_LOCAL_NED against LOCAL_POSITION_NED and SIH's ground truth, vehicles
@@ -14,9 +14,10 @@ drifted 0.5-0.6 m off the landing point during a 3 m descent, and two vehicles 1
 started came within 1.19-1.27 m of each other (three flights, both backends), while in OFFBOARD on position
 setpoints the same vehicles stayed within 0.1-0.3 m of their setpoints.  Handed to AUTO.LAND at 0.5 m, a
 loaded machine's land detector then took 4-12 s and two vehicles drifted 0.7-0.86 m in it (0.82 m apart,
-kill drill).  So the whole landing is flown in OFFBOARD: the xy setpoint stays where the vehicle was held,
-the altitude setpoint comes down to below the ground, PX4's land detector declares it landed, and the backend
-disarms at once (no seconds of estimate wander on the ground).
+kill drill).  So the landing is flown in OFFBOARD down to 0.25 m: the xy setpoint stays where the vehicle
+was held, the altitude setpoint comes down towards below the ground; AUTO.LAND then only touches down (its
+land detector; PX4's did not declare landed in OFFBOARD), and the backend disarms as soon as it says landed
+(no seconds of estimate wander on the ground).
 
 :class:`Descent` is the schedule (pure); :func:`fly_descent` runs it on an injected clock with the backend's
 altitude setter and altitude reading, so tests drive it on a manual clock.
@@ -36,11 +37,11 @@ from mission.clock import Clock
 class Descent:
     """The altitude schedule of a landing flown on position setpoints, down to touchdown.
 
-    The altitude setpoint comes down at ``speed`` to ``slow_m``, then at ``crawl`` (PX4's MPC_LAND_CRWL) to
-    ``floor_m`` below the take-off point, so that on the ground the position loop asks for less and less
-    thrust and PX4's land detector (which works in every mode) declares the vehicle landed; the backend then
-    disarms.  A vehicle not landed ``slack_s`` after the setpoint reached the floor is handed to the
-    autopilot's land mode.
+    The altitude setpoint comes down at ``speed`` to ``slow_m``, then at ``crawl`` (PX4's MPC_LAND_CRWL)
+    towards ``floor_m`` below the take-off point; the vehicle is handed to the autopilot's land mode (touchdown
+    detection, disarm) once its measured altitude is below ``handover_m``, or ``slack_s`` after the setpoint
+    reached the floor.  PX4's land detector did not declare a vehicle landed in OFFBOARD (three vehicles, 6 s
+    on the ground, PX4 SITL), so the last few centimetres are AUTO.LAND's.
 
     Attributes
     ----------
@@ -50,8 +51,10 @@ class Descent:
         Below ``slow_m`` (m above the take-off point) the setpoint comes down at ``crawl`` m/s.
     floor_m : float
         Where the setpoint stops, m (negative: below the take-off point).
+    handover_m : float
+        Measured altitude below which the land mode takes over, m.
     slack_s : float
-        Time allowed after the setpoint reached the floor for the land detector.
+        Time after the setpoint reached the floor when the land mode takes over anyway.
     period_s : float
         How often the setpoint is lowered.
     """
@@ -60,7 +63,8 @@ class Descent:
     slow_m: float = 0.5
     crawl: float = 0.3
     floor_m: float = -0.5
-    slack_s: float = 6.0
+    handover_m: float = 0.25
+    slack_s: float = 1.0
     period_s: float = 0.05
 
     def altitude(self, start_alt: float, elapsed: float) -> float:
@@ -82,9 +86,10 @@ class Descent:
 
 
 def fly_descent(clock: Clock, descent: Descent, start_alt: float, set_altitude: Callable[[float], None],
-                landed: Callable[[], bool], timeout: float) -> bool:
-    """Lower the altitude setpoint on ``descent``'s schedule until ``landed()`` (True), or until the schedule's
-    time plus its slack or ``timeout`` ran out (False: hand the vehicle to the land mode).
+                measured_altitude: Callable[[], float | None], timeout: float) -> bool:
+    """Lower the altitude setpoint on ``descent``'s schedule until the handover: True once the vehicle is below
+    the handover altitude, False when the schedule's time plus its slack (or ``timeout``) ran out first; either
+    way the land mode takes over.
 
     Parameters
     ----------
@@ -95,8 +100,8 @@ def fly_descent(clock: Clock, descent: Descent, start_alt: float, set_altitude: 
     set_altitude : callable
         ``set_altitude(alt)``: the backend's altitude setpoint, metres above the take-off point (the xy
         setpoint is the backend's business: it keeps the held xy).
-    landed : callable
-        The autopilot's land detector says the vehicle is on the ground.
+    measured_altitude : callable
+        The vehicle's measured altitude above its take-off point (None: unknown).
     timeout : float
         Seconds allowed.
     """
@@ -105,7 +110,8 @@ def fly_descent(clock: Clock, descent: Descent, start_alt: float, set_altitude: 
     while True:
         elapsed = clock.now() - t0
         set_altitude(descent.altitude(start_alt, elapsed))
-        if landed():
+        alt = measured_altitude()
+        if alt is not None and alt <= descent.handover_m:
             return True
         if elapsed >= limit:
             return False

@@ -613,34 +613,27 @@ class MavlinkVehicle(LocalFrame, Vehicle):
             ground = self._z_ground if self._z_ground is not None else z_now + self._altitude(z_now)
             self._z_target = ground - altitude
 
-    def _descend(self, timeout: float) -> bool:
-        """Land in OFFBOARD at the held xy (:mod:`mission.landing`: PX4's AUTO.LAND drifts 0.5-0.9 m), then
-        disarm; True once landed.  False (nothing done, or not landed in time): the caller's AUTO.LAND lands.
+    def _descend(self, timeout: float) -> None:
+        """Descend in OFFBOARD at the held xy to the handover altitude (:mod:`mission.landing`: PX4's AUTO.LAND
+        drifts 0.5-0.9 m); AUTO.LAND then touches down.
 
         Only for a vehicle we hold in OFFBOARD: one that left OFFBOARD (a failsafe, the pilot, a take-off that
         failed) is not put back into it; AUTO.LAND does its whole landing.
         """
         s = self.state()
         if not DESCENT.needed(s.altitude) or s.position is None or s.landed or not self._hold_setpoint():
-            return False
-        log.info("%s: landing in OFFBOARD from %.1f m, holding xy (at [%.2f, %.2f])", self._name, s.altitude,
+            return
+        log.info("%s: descending in OFFBOARD from %.1f m, holding xy (at [%.2f, %.2f])", self._name, s.altitude,
                  *s.position)
         with self._lock:
             start = self._altitude(self._z_target) if self._z_target is not None else s.altitude
-        if not fly_descent(self.clock, DESCENT, start, self._set_altitude, lambda: self.state().landed, timeout):
-            log.warning("%s: not landed in OFFBOARD (altitude %s): AUTO.LAND from here", self._name,
-                        self.state().altitude)
-            return False
-        try:  # on the ground: disarm now rather than after COM_DISARM_LAND of estimate wander
-            self.disarm(3.0)
-        except VehicleError as exc:
-            log.info("%s: disarm after touchdown not taken (%s): PX4 disarms by itself", self._name, exc)
-        return True
+        if not fly_descent(self.clock, DESCENT, start, self._set_altitude, lambda: self.state().altitude,
+                           timeout):
+            log.info("%s: altitude %s at the end of the descent: AUTO.LAND from here", self._name,
+                     self.state().altitude)
 
     def land(self, timeout: float) -> None:
-        if self._descend(min(timeout, 30.0)):
-            self._stop_stream()
-            return
+        self._descend(min(timeout, 30.0))
         self._hold_here()
         self.command(21, 0, 0, 0, math.nan, math.nan, math.nan, math.nan, timeout=min(timeout, 3.0))
         if not wait_until(self.clock, lambda: self.state().mode == "AUTO.LAND" or self.state().landed,
@@ -649,6 +642,10 @@ class MavlinkVehicle(LocalFrame, Vehicle):
         self._stop_stream()
         if not wait_until(self.clock, lambda: self.state().landed, timeout):
             raise VehicleTimeout(f"{self._name}: not landed after {timeout:g} s")
+        try:  # on the ground: disarm now rather than after COM_DISARM_LAND of estimate wander
+            self.disarm(3.0)
+        except VehicleError as exc:
+            log.info("%s: disarm after touchdown not taken (%s): PX4 disarms by itself", self._name, exc)
 
     def return_home(self, timeout: float) -> None:
         self._hold_here()

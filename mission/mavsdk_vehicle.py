@@ -560,21 +560,21 @@ class MavsdkVehicle(LocalFrame, Vehicle):
         if not wait_until(self.clock, lambda: self.state().mode == "AUTO.LOITER", timeout):
             raise VehicleTimeout(f"{self._name}: hold not seen (mode {self.state().mode})")
 
-    def _descend(self, timeout: float) -> bool:
-        """Land in OFFBOARD at the held xy (:mod:`mission.landing`: PX4's AUTO.LAND drifts 0.5-0.9 m), then
-        disarm; True once landed.  False (nothing done, or not landed in time): the caller's land action lands.
+    def _descend(self, timeout: float) -> None:
+        """Descend in OFFBOARD at the held xy to the handover altitude (:mod:`mission.landing`: PX4's AUTO.LAND
+        drifts 0.5-0.9 m); the land action then touches down.
 
         Only for a vehicle we hold in OFFBOARD: one that left OFFBOARD (a failsafe, the pilot, a take-off that
         failed) is not put back into it; the land action does its whole landing.
         """
         s = self.state()
         if not DESCENT.needed(s.altitude) or s.position is None or s.landed or not self._holding_offboard():
-            return False
+            return
         with self._lock:
             held = self._last_position
         xy = np.array(held if held is not None else s.position, dtype=float)
         self.set_setpoint(xy, np.zeros(2))
-        log.info("%s: landing in OFFBOARD from %.1f m, holding xy at [%.2f, %.2f]", self._name, s.altitude, *xy)
+        log.info("%s: descending in OFFBOARD from %.1f m, holding xy at [%.2f, %.2f]", self._name, s.altitude, *xy)
         with self._lock:
             start = self._altitude(self._z_target) if self._z_target is not None else s.altitude
 
@@ -587,29 +587,21 @@ class MavsdkVehicle(LocalFrame, Vehicle):
                 self._z_target = ground - alt
             self.set_setpoint(xy, np.zeros(2))  # MAVSDK streams the latest setpoint: give it the new z
 
-        if not fly_descent(self.clock, DESCENT, start, set_altitude, lambda: self.state().landed, timeout):
-            log.warning("%s: not landed in OFFBOARD (altitude %s): land action from here", self._name,
-                        self.state().altitude)
-            return False
-        try:  # on the ground: disarm now rather than after COM_DISARM_LAND of estimate wander
-            self._call("disarm", self.action.disarm(), 3.0)
-        except VehicleError as exc:
-            log.info("%s: disarm after touchdown not taken (%s): PX4 disarms by itself", self._name, exc)
-        try:
-            self._call("offboard stop", self.offboard.stop(), 3.0)
-        except VehicleError:
-            pass
-        self._offboard_active = False
-        return True
+        if not fly_descent(self.clock, DESCENT, start, set_altitude, lambda: self.state().altitude, timeout):
+            log.info("%s: altitude %s at the end of the descent: land action from here", self._name,
+                     self.state().altitude)
 
     def land(self, timeout: float) -> None:
-        if self._descend(min(timeout, 30.0)):
-            return
+        self._descend(min(timeout, 30.0))
         self._hold_here()
         self._call("land", self.action.land(), 5.0)
         self._offboard_active = False
         if not wait_until(self.clock, lambda: self.state().landed, timeout):
             raise VehicleTimeout(f"{self._name}: not landed after {timeout:g} s")
+        try:  # on the ground: disarm now rather than after COM_DISARM_LAND of estimate wander
+            self._call("disarm", self.action.disarm(), 3.0)
+        except VehicleError as exc:
+            log.info("%s: disarm after touchdown not taken (%s): PX4 disarms by itself", self._name, exc)
 
     def return_home(self, timeout: float) -> None:
         self._call("return to launch", self.action.return_to_launch(), 5.0)

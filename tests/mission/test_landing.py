@@ -54,27 +54,27 @@ class Climber:
 def _fly(v: Climber, descent: Descent = DESCENT, start: float = 3.0, timeout: float = 30.0):
     clock = SleepyClock(v.advance)
     v.clock = clock
-    done = fly_descent(clock, descent, start, v.set_altitude, v.landed, timeout)
+    done = fly_descent(clock, descent, start, v.set_altitude, lambda: v.alt, timeout)
     return done, clock.t
 
 
-def test_the_whole_landing_is_flown_on_setpoints_down_to_touchdown():
+def test_the_landing_is_flown_on_setpoints_down_to_a_few_centimetres():
     v = Climber(3.0)
     done, t = _fly(v)
-    assert done and v.alt == 0.0  # landed by the land detector, never handed to the land mode
+    assert done and v.alt <= DESCENT.handover_m  # the land mode only touches down
     # the setpoint came down continuously, never faster than the descent speed (no step the position loop would
-    # jump at), and at the crawl speed over the last half metre, to below the ground (so that the thrust goes)
+    # jump at), and at the crawl speed over the last half metre, towards below the ground
     steps = [(a1 - a0) / (t1 - t0) for (t0, a0), (t1, a1) in zip(v.setpoints, v.setpoints[1:]) if t1 > t0]
     assert min(steps) >= -DESCENT.speed - 1e-9
     low = [(a1 - a0) / (t1 - t0) for (t0, a0), (t1, a1) in zip(v.setpoints, v.setpoints[1:])
            if t1 > t0 and a0 < DESCENT.slow_m - 1e-6]
     assert low and min(low) >= -DESCENT.crawl - 1e-9
-    assert min(a for _, a in v.setpoints) < 0.0
-    assert t < DESCENT.duration(3.0) + DESCENT.slack_s
+    assert t < DESCENT.duration(3.0)
 
 
-def test_a_vehicle_the_land_detector_does_not_see_landed_is_handed_to_the_land_mode():
-    v = Climber(3.0, detect_s=None)
+def test_a_vehicle_that_does_not_come_down_is_handed_to_the_land_mode_after_the_slack():
+    v = Climber(3.0)
+    v.advance = lambda dt: None  # its altitude estimate sits at 3 m
     done, t = _fly(v)
     assert not done
     assert t == pytest.approx(DESCENT.duration(3.0) + DESCENT.slack_s, abs=0.1)
@@ -82,7 +82,8 @@ def test_a_vehicle_the_land_detector_does_not_see_landed_is_handed_to_the_land_m
 
 
 def test_descent_times_out():
-    v = Climber(3.0, detect_s=None)
+    v = Climber(3.0)
+    v.advance = lambda dt: None
     done, t = _fly(v, timeout=5.0)
     assert not done and t == pytest.approx(5.0, abs=0.1)
 
