@@ -55,7 +55,8 @@ class Measured:
     ``max_altitude_error``: the largest |altitude above the take-off point - target| in the coverage phase: in
     OFFBOARD, from when every vehicle is in OFFBOARD until the landing descent (flown in OFFBOARD) starts;
     ``offboard_s``: vehicle-seconds spent in OFFBOARD (summed over the vehicles); ``fixes``: GLOBAL_POSITION_INT heard per vehicle;
-    ``closest``: when and where the smallest distance was seen (for a failure message).
+    ``closest``: when and where the smallest distance was seen (for a failure message);
+    ``min_separation_not_landing``: the smallest distance outside the moments both are in AUTO.LAND.
     """
 
     min_separation: float
@@ -64,6 +65,8 @@ class Measured:
     offboard_s: float
     fixes: dict[int, int]
     closest: str = ""
+    #: the smallest distance leaving out the moments when both vehicles are in AUTO.LAND (PX4's touchdown)
+    min_separation_not_landing: float = float("inf")
 
 
 class Observer:
@@ -209,7 +212,7 @@ def measure_tracks(tracks_in: list[Track], origin: tuple[float, float, float], v
             alt_err = max(alt_err, float(np.abs(lla[off, 2] - z0 - altitude).max()))
 
     # pairwise distance on a common 20 Hz grid, each vehicle only inside the span it was heard
-    sep, closest = float("inf"), ""
+    sep, closest, sep_nl = float("inf"), "", float("inf")
     t_first = min(float(v[0][0]) for v in tracks.values()) if tracks else 0.0
     keys = sorted(enu)
     for a in range(len(keys)):
@@ -228,13 +231,16 @@ def measure_tracks(tracks_in: list[Track], origin: tuple[float, float, float], v
             pa = np.stack([np.interp(grid, ta, enu[keys[a]][:, j]) for j in (0, 1)], axis=1)
             pb = np.stack([np.interp(grid, tb, enu[keys[b]][:, j]) for j in (0, 1)], axis=1)
             d = np.linalg.norm(pa - pb, axis=1)
+            landing = _in_mode(grid, tracks[keys[a]][2], "AUTO.LAND") & _in_mode(grid, tracks[keys[b]][2], "AUTO.LAND")
+            if (~landing).any():
+                sep_nl = min(sep_nl, float(d[~landing].min()))
             j = int(d.argmin())
             if d[j] < sep:
                 sep = float(d[j])
                 modes = [_mode_at(tracks[k][2], grid[j]) for k in (keys[a], keys[b])]
                 closest = (f"systems {keys[a]} and {keys[b]} at t={grid[j] - t_first:.1f} s, at "
                            f"{np.round(pa[j], 2).tolist()} / {np.round(pb[j], 2).tolist()}, modes {modes}")
-    return Measured(sep, outside, alt_err, offboard_s, {k: len(v[0]) for k, v in tracks.items()}, closest)
+    return Measured(sep, outside, alt_err, offboard_s, {k: len(v[0]) for k, v in tracks.items()}, closest, sep_nl)
 
 
 def _descent_start(t: np.ndarray, vz: np.ndarray, off: np.ndarray, rate: float = 0.4, window: float = 1.0) -> float:

@@ -57,3 +57,14 @@ def test_altitude_error_is_measured_from_all_in_offboard_to_where_the_landing_de
                (8.0, "AUTO.LAND", True), (9.0, "AUTO.LOITER", False)]
     m = measure_tracks([a, b], ORIGIN, SQUARE, 3.0)
     assert abs(m.max_altitude_error - 0.2) < 0.01, m
+
+
+def test_the_separation_outside_the_touchdowns_leaves_out_only_moments_both_are_in_auto_land():
+    # 2 m apart in OFFBOARD; 0.5 m apart while both are in AUTO.LAND (t 8.5-9); the tracks' modes: AUTO.LAND 8-9
+    a = track(1, lambda t: 1.0)
+    b = track(2, lambda t: 1.5 if 8.5 <= t < 9.0 else 3.0)
+    m = measure_tracks([a, b], ORIGIN, SQUARE, 3.0)
+    assert abs(m.min_separation - 0.5) < 0.02 and abs(m.min_separation_not_landing - 2.0) < 0.02, m
+    b.modes = [(0.0, "AUTO.LOITER", False), (3.0, "OFFBOARD", True), (9.0, "AUTO.LAND", True),
+               (9.5, "AUTO.LOITER", False)]  # b still in OFFBOARD then: that counts
+    assert abs(measure_tracks([a, b], ORIGIN, SQUARE, 3.0).min_separation_not_landing - 0.5) < 0.02
