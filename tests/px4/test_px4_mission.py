@@ -32,7 +32,7 @@ def _separation_and_fence(m, why: str) -> None:
 
     Hard assertions, except one known gap (issue 11): the touchdown.  The landing is flown in OFFBOARD down to
     0.25 m, then PX4's AUTO.LAND touches down and its land detector (seconds on a loaded machine) ends it; in
-    that last phase two vehicles drifted 0.6-0.86 m (0.82 and 0.88 m apart, 2 of the last 32 PX4 flights).  A
+    that last phase two vehicles drifted 0.6-0.86 m (0.82 and 0.88 m apart, 2 of 36 PX4 test flights of the session).  A
     breach while both vehicles of the pair are in AUTO.LAND is an expected failure with the observer's
     figures; anywhere else (take-off, OFFBOARD, hold, one vehicle still descending) it fails the test.
     """
