@@ -32,9 +32,9 @@ def _separation_and_fence(m, why: str) -> None:
 
     Hard assertions, except one known gap (issue 11): the touchdown.  The landing is flown in OFFBOARD down to
     0.25 m, then PX4's AUTO.LAND touches down and its land detector (seconds on a loaded machine) ends it; in
-    that last phase two vehicles drifted 0.6-0.86 m (0.82 and 0.88 m apart, 2 of 36 PX4 test flights of the session).  A
-    breach while both vehicles of the pair are in AUTO.LAND is an expected failure with the observer's
-    figures; anywhere else (take-off, OFFBOARD, hold, one vehicle still descending) it fails the test.
+    that last phase two vehicles drifted 0.6-0.86 m (0.82 and 0.88 m apart, 2 of 36 PX4 test flights of the
+    session).  A breach while both vehicles of the pair are in AUTO.LAND is an expected failure with the
+    observer's figures; anywhere else (take-off, OFFBOARD, hold, one vehicle still descending) it fails.
     """
     print(f"observer: min separation {m.min_separation:.3f} m ({m.closest}), outside AUTO.LAND touchdowns "
           f"{m.min_separation_not_landing:.3f} m, {m.max_outside:.3f} m outside Q, altitude error "
