@@ -169,7 +169,8 @@ class Observer:
                 sysids: list[int] | None = None) -> Measured:
         """The :class:`Measured` of the flight so far (region frame about ``origin``, Q = ``vertices``)."""
         with self._lock:
-            tracks = [Track(tr.sysid, list(tr.t), list(tr.lla), list(tr.modes), vz=list(tr.vz)) for tr in self.tracks.values()
+            tracks = [Track(tr.sysid, list(tr.t), list(tr.lla), list(tr.modes), vz=list(tr.vz))
+                      for tr in self.tracks.values()
                       if sysids is None or tr.sysid in sysids]
         return measure_tracks(tracks, origin, vertices, altitude)
 
