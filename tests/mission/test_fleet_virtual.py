@@ -1,0 +1,119 @@
+"""The fleet's fault handling, flown by the real Fleet and pymavlink backend on virtual time.
+
+Each test flies a whole mission (connect, pre-arm wait, take-off, OFFBOARD together, control, hold,
+capture, land) against the PX4-like emulator in memory (``virtual_fleet.fly_virtual``): no sockets, no
+sleeps, so the fault fires at a set moment of the flight however loaded the machine is.  What is about
+real time (the setpoint stream under a stalled controller, SIGINT to the process, the Quick start
+command over UDP) is flown in real time in ``test_fly_sim.py`` and ``tests/photo/test_fly_images.py``.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+from flying import fast_mission  # noqa: E402
+from virtual_fleet import fly_virtual  # noqa: E402
+
+from mission.fly import sim_layout  # noqa: E402
+from mission.outcome import EXIT_TIMEOUT, Outcome, exit_status  # noqa: E402
+
+#: Virtual seconds after the start by which the PX4-like fleet flies under velocity control (pre-arm
+#: checks, climb, hold until all are up, stream, OFFBOARD take about 20 s of its time).
+FLYING_S = 22.0
+
+
+def assert_all_down(result, expect_dropped=()) -> None:
+    for name, v in result.vehicles.items():
+        if name in expect_dropped:
+            assert v["step"] == "dropped", (name, v["events"])
+            continue
+        assert v["step"] == "done", (name, v["events"])
+        assert v["landed"] and not v["armed"], (name, v)
+
+
+def test_whole_mission_converges_captures_and_lands(monkeypatch):
+    cfg = fast_mission()
+    result, fleet, _ = fly_virtual(cfg, sim_layout(cfg, 3, seed=4), monkeypatch)
+    assert result.outcome is Outcome.CONVERGED and result.converged and result.reason == "converged"
+    assert_all_down(result)
+    assert len(result.captures) == 3 and all(c.ok for c in result.captures)
+    assert result.costs["H_h"] < result.costs["grid_H_h"]  # the uniform grid of three is the baseline
+    for v in fleet.vehicles:  # none fell out of OFFBOARD on its own: it left when told to hold
+        modes = [m for _, m in v.mode_log]
+        assert modes[modes.index("OFFBOARD") + 1] == "AUTO.LOITER", modes
+
+
+def test_killed_vehicle_is_dropped_and_the_rest_converge_and_capture(monkeypatch):
+    """Was ``covphoto fly --sim 5 --kill 2@22`` in real time (test_fly_sim, now extended)."""
+    cfg = fast_mission()
+    layout = sim_layout(cfg, 5, seed=0)
+    result, _, _ = fly_virtual(cfg, layout, monkeypatch, at=[(FLYING_S, lambda f: f.kill(2))])
+    v = result.vehicles["sys3"]
+    assert v["step"] == "dropped" and "no heartbeat" in v["error"], v
+    assert result.outcome is Outcome.CONVERGED, result.reason
+    assert sorted(result.active) == ["sys1", "sys2", "sys4", "sys5"]
+    assert_all_down(result, expect_dropped={"sys3"})
+    assert len(result.captures) == 4 and "sys3" not in {c.vehicle for c in result.captures}
+    assert result.min_separation >= cfg.min_separation
+    assert result.costs["H_h"] < result.costs["grid_H_h"]  # the four re-covered Q: better than four on the grid
+
+
+def test_low_battery_sends_that_vehicle_home_and_the_rest_carry_on(monkeypatch):
+    cfg = fast_mission()
+    layout = sim_layout(cfg, 4, seed=3)
+    result, fleet, _ = fly_virtual(cfg, layout, monkeypatch, sim_kw={"params": {"RTL_RETURN_ALT": 1.5}},
+                                   at=[(FLYING_S, lambda f: f.drain_battery(1, 0.0, level=0.18))])
+    v = result.vehicles["sys2"]
+    assert any(e.startswith("returning") for e in v["events"]), v["events"]
+    assert v["step"] == "done" and v["landed"] and not v["armed"]
+    assert "AUTO.RTL" in [m for _, m in fleet.vehicles[1].mode_log]
+    # it landed where it took off (to the PX4-like descent's drift)
+    assert np.linalg.norm(np.array(v["position"]) - layout[1]) < 1.0
+    assert result.converged and sorted(result.active) == ["sys1", "sys3", "sys4"]
+    assert len(result.captures) == 3
+    assert all(s["landed"] for s in result.vehicles.values())
+
+
+def test_vehicle_that_leaves_offboard_is_put_back_once_then_held_and_landed(monkeypatch):
+    cfg = fast_mission()
+    layout = sim_layout(cfg, 3, seed=4)
+    # a 1.6 s link cut: PX4 leaves OFFBOARD after COM_OF_LOSS_T = 1 s, the heartbeat gap stays under 3 s
+    cut = (lambda f: f.cut_link(0, 1.6))
+    result, fleet, _ = fly_virtual(cfg, layout, monkeypatch, at=[(FLYING_S, cut), (FLYING_S + 8.0, cut)])
+    ev = result.vehicles["sys1"]["events"]
+    assert any("switching back once" in e for e in ev), ev
+    assert any("under velocity control again" in e for e in ev), ev
+    assert any("left velocity control again: holding, then landing" in e for e in ev), ev
+    assert result.vehicles["sys1"]["step"] == "done" and result.vehicles["sys1"]["landed"]
+    modes = [m for _, m in fleet.vehicles[0].mode_log]
+    assert modes.count("OFFBOARD") == 2 and "AUTO.LAND" in modes
+    assert all(v["landed"] for v in result.vehicles.values())
+
+
+def test_timeout_is_not_converged_holds_and_lands_everyone(monkeypatch):
+    """The mission logic behind ``covphoto fly --timeout 2`` exiting 3 (the CLI wiring: test_fly_sim)."""
+    cfg = fast_mission(converge_timeout_s=2.0)
+    result, _, _ = fly_virtual(cfg, sim_layout(cfg, 3, seed=0), monkeypatch)
+    assert result.outcome is Outcome.TIMEOUT and not result.converged and result.reason == "timeout"
+    assert result.captures == []
+    assert_all_down(result)
+    assert exit_status(result.outcome, all(v["landed"] for v in result.vehicles.values())) == EXIT_TIMEOUT
+
+
+def test_stop_request_holds_and_lands_everyone(monkeypatch):
+    """What SIGINT / SIGTERM set (mission.fly.stop_on_signals): the real signal is test_fly_sim's."""
+    stop = threading.Event()
+    cfg = fast_mission()
+    result, _, _ = fly_virtual(cfg, sim_layout(cfg, 4, seed=0), monkeypatch, stop=stop,
+                               at=[(FLYING_S + 1.0, lambda f: stop.set())])
+    assert result.outcome is Outcome.ABORTED and result.reason == "interrupted" and not result.converged
+    assert result.captures == []
+    assert_all_down(result)
+    for v in result.vehicles.values():
+        assert any("holding" in e for e in v["events"]), v["events"]  # held before landing
+

@@ -1,0 +1,234 @@
+"""The real :class:`mission.fleet.Fleet` and pymavlink backend flying the emulator on virtual time.
+
+:mod:`virtual` steps the pure supervisor through a MAVLink shell of its own; this module flies the
+*same code* ``covphoto fly`` flies -- :class:`~mission.fleet.Fleet` (its runners, threads, fault
+handling, hold, capture, land) and :class:`~mission.mavlink_vehicle.MavlinkVehicle` (commands, acks,
+arming retries, mode changes, setpoint encoding) -- against ``sim.SimFleet(transport="memory")``, with
+no sockets and no sleeps, so a fault drill that takes a minute of flight runs in seconds and does not
+depend on how loaded the machine is.  Only two things are replaced, both of them I/O:
+
+- the link: :class:`MemoryLink` has :class:`mission.link.MavLink`'s interface (``mav``, ``send``,
+  ``subscribe``) over a vehicle's in-memory port instead of a UDP socket and its reader thread;
+- the passing of time: :class:`VirtualClock` is the :class:`mission.clock.Clock` every part is given.
+  Time moves only inside ``sleep``: the sleeper that is due first moves the emulator forward, tick by
+  tick, delivers what was sent, parses what the vehicles sent and hands it to the backends' handlers,
+  and resends every streaming vehicle's latest setpoint at the backend's stream rate (the job of the
+  backend's real-time stream thread, whose own timing is proven on real time by
+  ``test_setpoint_stream_never_pauses_when_the_controller_is_slow``).
+
+Threads of the fleet that compute do not stop time for the others (as on a real machine, a step that
+computes while another thread waits lets time pass), so two runs can differ by a few ticks; the tests
+assert what the mission logic decides, not the exact figures.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import common as ml
+
+import sim
+from mission.config import MissionConfig, build_coverage
+from mission.vehicle import GeoPoint
+
+_EPS = 1e-9
+
+
+class VirtualClock:
+    """A :class:`mission.clock.Clock` on a memory-transport ``SimFleet``'s virtual time.
+
+    Parameters
+    ----------
+    fleet : sim.SimFleet
+        Started, ``transport="memory"``.
+    tick : float
+        Largest step time is moved by at once, s (the delivery and parsing granularity).
+    at : sequence of (seconds, fn(fleet))
+        Fault drills, run when virtual time reaches each time.
+    """
+
+    def __init__(self, fleet: sim.SimFleet, tick: float = 0.01,
+                 at: Sequence[tuple[float, Callable[[sim.SimFleet], Any]]] = ()) -> None:
+        self.fleet = fleet
+        self.tick = tick
+        self._cv = threading.Condition(threading.RLock())
+        self._sleepers: dict[int, float] = {}
+        self._next = 0
+        self.links: list[MemoryLink] = []
+        self._streams: dict[int, tuple[Any, float]] = {}  # id(vehicle) -> (vehicle, next due)
+        self.stream_period = 0.05
+        self._drills = sorted(((fleet.now() + t, k, fn) for k, (t, fn) in enumerate(at)), key=lambda d: d[:2])
+
+    def now(self) -> float:
+        # lock-free: handlers call it while holding their vehicle's lock
+        return self.fleet.now()
+
+    def sleep(self, seconds: float) -> None:
+        with self._cv:
+            target = self.now() + max(0.0, seconds)
+            me = self._next
+            self._next += 1
+            self._sleepers[me] = target
+            try:
+                while self.now() < target - _EPS:
+                    if target > min(self._sleepers.values()) + _EPS:
+                        # another thread is due first: it moves time; wake when it has
+                        self._cv.wait(0.05)
+                        continue
+                    self._advance(min(target, self.now() + self.tick))
+                    self._cv.notify_all()
+            finally:
+                del self._sleepers[me]
+                self._cv.notify_all()
+
+    def run_for(self, seconds: float) -> None:
+        """Let ``seconds`` pass (the test's own thread, e.g. after the mission, to watch the vehicles)."""
+        self.sleep(seconds)
+
+    # -- the I/O the real shells do on their threads ------------------------------------------
+
+    def _advance(self, t: float) -> None:
+        while self._drills and self._drills[0][0] <= t:
+            when, _, fn = self._drills.pop(0)
+            self._deliver()
+            self.fleet.advance(max(when, self.now()))
+            fn(self.fleet)
+        now = self.now()
+        for key, (v, due) in list(self._streams.items()):
+            if due <= now + _EPS:
+                if v._stream_on.is_set() and not v._closed.is_set():
+                    v._send_setpoint()
+                self._streams[key] = (v, max(due + self.stream_period, now))
+        self._deliver()
+        self.fleet.advance(t)
+        for link in self.links:
+            link._pump()
+
+    def _deliver(self) -> None:
+        for link in self.links:
+            link._deliver()
+
+    # the backend's stream thread (mission.mavlink_vehicle._Streamer), on virtual time
+    def stream_add(self, v: Any) -> None:
+        with self._cv:
+            self._streams[id(v)] = (v, self.now() + self.stream_period)
+        v._send_setpoint()  # first setpoint now, as the real stream does
+
+    def stream_remove(self, v: Any) -> None:
+        with self._cv:
+            self._streams.pop(id(v), None)
+
+
+class _Streamer:
+    """What :meth:`mission.mavlink_vehicle._Streamer.get` returns under :func:`virtual_streams`."""
+
+    def __init__(self, clock: VirtualClock, rate_hz: float) -> None:
+        self.clock = clock
+        clock.stream_period = 1.0 / rate_hz
+
+    def add(self, v: Any) -> None:
+        self.clock.stream_add(v)
+
+    def remove(self, v: Any) -> None:
+        self.clock.stream_remove(v)
+
+
+class MemoryLink:
+    """:class:`mission.link.MavLink`'s interface over one vehicle's in-memory port.
+
+    ``send`` only queues the datagram (any thread, never blocking on the clock); the clock delivers it at
+    the current virtual time and dispatches what the vehicle sent to the subscribed handlers.
+    """
+
+    def __init__(self, clock: VirtualClock, port: Any, url: str) -> None:
+        self.url = url
+        self.port = port
+        self._out: collections.deque[bytes] = collections.deque()
+        self._send_lock = threading.Lock()
+        self.mav = ml.MAVLink(self, srcSystem=255, srcComponent=190)
+        self._parser = ml.MAVLink(None)
+        self._parser.robust_parsing = True
+        self._handlers: dict[int, list[Callable[[Any], None]]] = {}
+        self._any: list[Callable[[Any], None]] = []
+        self.counts: collections.Counter[int] = collections.Counter()
+        self.errors = 0
+        clock.links.append(self)
+
+    def write(self, buf: bytes) -> None:  # pymavlink's MAVLink(file=...) writes here
+        self._out.append(bytes(buf))
+
+    def send(self, msg: Any) -> None:
+        with self._send_lock:
+            self.mav.send(msg)
+
+    def subscribe(self, system_id: int, handler: Callable[[Any], None]) -> None:
+        self._handlers.setdefault(system_id, []).append(handler)
+
+    def subscribe_all(self, handler: Callable[[Any], None]) -> None:
+        self._any.append(handler)
+
+    def unsubscribe(self, system_id: int, handler: Callable[[Any], None]) -> None:
+        hs = self._handlers.get(system_id, [])
+        if handler in hs:
+            hs.remove(handler)
+
+    def close(self) -> None:
+        self._handlers.clear()
+        self._any.clear()
+
+    def _deliver(self) -> None:
+        while self._out:
+            self.port.send(self._out.popleft())
+
+    def _pump(self) -> None:
+        for data in self.port.receive():
+            for m in self._parser.parse_buffer(data) or []:
+                if m.get_type() == "BAD_DATA":
+                    self.errors += 1
+                    continue
+                sid = m.get_srcSystem()
+                self.counts[sid] += 1
+                for h in list(self._handlers.get(sid, ())) + list(self._any):
+                    h(m)
+
+
+def fly_virtual(cfg: MissionConfig, layout: np.ndarray, monkeypatch: Any, *, sim_kw: dict | None = None,
+                at: Sequence[tuple[float, Callable[[sim.SimFleet], Any]]] = (), after_s: float = 0.0,
+                **fleet_kw: Any):
+    """Fly ``cfg`` with the real Fleet and pymavlink backend over a memory-transport SimFleet.
+
+    The counterpart of :func:`flying.fly_centralised` (same arguments; ``at`` drills on virtual time;
+    ``monkeypatch`` is pytest's, to put the backend's setpoint stream on the virtual clock for this test).
+    Returns ``(FleetResult, SimFleet, VirtualClock)``; ``after_s`` more virtual seconds pass after the
+    mission (to see what the vehicles do next).
+    """
+    from mission import mavlink_vehicle
+    from mission.fleet import Fleet
+    from mission.mavlink_vehicle import MavlinkVehicle
+
+    kw = dict(gcs_port=False, transport="memory", **(sim_kw or {}))
+    fleet = sim.SimFleet(len(layout), layout=layout, **kw).start()
+    try:
+        clock = VirtualClock(fleet, at=at)
+        streamers: dict[float, _Streamer] = {}
+        monkeypatch.setattr(mavlink_vehicle._Streamer, "get",
+                            classmethod(lambda cls, rate: streamers.setdefault(rate, _Streamer(clock, rate))))
+        cfg = cfg.with_overrides(origin=GeoPoint(*fleet.home), backend="pymavlink")
+        rate = max(cfg.rate_hz, 10.0)  # as mission.backends.open_vehicles
+        vehicles = [MavlinkVehicle(MemoryLink(clock, fleet.port(i), f"memory://sys{e.sysid}"), e.sysid,
+                                   origin=cfg.origin, clock=clock, stream_rate_hz=rate)
+                    for i, e in enumerate(fleet.endpoints)]
+        # offload=False: the coverage child process would compute on real time beside a virtual loop
+        result = Fleet(vehicles, cfg, build_coverage(cfg), clock=clock, offload=False, **fleet_kw).run()
+        if after_s > 0:
+            clock.run_for(after_s)
+        for v in vehicles:
+            v.close()
+        return result, fleet, clock
+    finally:
+        fleet.stop()
+
