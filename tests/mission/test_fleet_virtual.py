@@ -9,6 +9,7 @@ command over UDP) is flown in real time in ``test_fly_sim.py`` and ``tests/photo
 
 from __future__ import annotations
 
+import argparse
 import sys
 import threading
 from pathlib import Path
@@ -16,10 +17,10 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from flying import fast_mission  # noqa: E402
+from flying import fast_mission, fast_mission_file  # noqa: E402
 from virtual_fleet import fly_virtual  # noqa: E402
 
-from mission.fly import sim_layout  # noqa: E402
+from mission.fly import build_config, configure, sim_layout  # noqa: E402
 from mission.outcome import EXIT_TIMEOUT, Outcome, exit_status  # noqa: E402
 
 #: Virtual seconds after the start by which the PX4-like fleet flies under velocity control (pre-arm
@@ -95,9 +96,12 @@ def test_vehicle_that_leaves_offboard_is_put_back_once_then_held_and_landed(monk
     assert all(v["landed"] for v in result.vehicles.values())
 
 
-def test_timeout_is_not_converged_holds_and_lands_everyone(monkeypatch):
-    """The mission logic behind ``covphoto fly --timeout 2`` exiting 3 (the CLI wiring: test_fly_sim)."""
-    cfg = fast_mission(converge_timeout_s=2.0)
+def test_timeout_is_not_converged_holds_and_lands_everyone(monkeypatch, tmp_path):
+    """``covphoto fly MISSION --timeout 2`` exits 3: the flag, the Fleet's outcome, the exit status."""
+    ap = argparse.ArgumentParser()
+    configure(ap)
+    cfg = build_config(ap.parse_args([fast_mission_file(tmp_path / "m.toml"), "--timeout", "2"]))
+    assert cfg.converge_timeout_s == 2.0
     result, _, _ = fly_virtual(cfg, sim_layout(cfg, 3, seed=0), monkeypatch)
     assert result.outcome is Outcome.TIMEOUT and not result.converged and result.reason == "timeout"
     assert result.captures == []

@@ -1,4 +1,10 @@
-"""End-to-end flights against the in-process simulator (sim/): whole missions, faults, SIGINT, agents."""
+"""End-to-end flights against the in-process simulator (sim/) in real time, over UDP.
+
+Only what is about real time runs here by default: a real SIGINT to the real process, and the setpoint
+stream under a stalled controller.  The fault drills (kill, low battery, OFFBOARD loss, timeout, stop) fly
+the same Fleet on virtual time in ``test_fleet_virtual.py``; the Quick start command flies in
+``tests/photo/test_fly_images.py``.
+"""
 
 from __future__ import annotations
 
@@ -105,7 +111,7 @@ def test_quick_start_converges_captures_and_lands(capsys):
     assert Region.rectangle(0.0, 0.0, side, side).contains(np.array(out["final"]), tol=0.3).all()
 
 
-@pytest.mark.extended  # the PX4 kill drill of the default run flies the same fault on real PX4
+@pytest.mark.extended  # test_fleet_virtual flies the same drill through the same Fleet on virtual time
 @pytest.mark.slow
 def test_killed_vehicle_is_dropped_and_the_rest_converge_and_capture(capsys, mission_file):
     rc, out = fly_cli(capsys, mission_file, "--sim", "5", "--kill", f"2@{FLYING_S:g}")
@@ -120,19 +126,11 @@ def test_killed_vehicle_is_dropped_and_the_rest_converge_and_capture(capsys, mis
     assert out["costs"]["H_h"] < grid_H_h(4)
 
 
-def test_timeout_exits_3_and_is_not_converged(capsys, mission_file):
-    rc, out = fly_cli(capsys, mission_file, "--sim", "3", "--timeout", "2")
-    assert rc == 3, out["reason"]
-    assert not out["converged"] and out["outcome"] == "timeout" and out["reason"] == "timeout"
-    assert out["captures"] == []
-    assert_all_down(out)
-
-
 @pytest.mark.slow
 def test_sigint_holds_and_lands_everyone(tmp_path):
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "covphoto.cli", "fly", fast_mission_file(tmp_path / "m.toml"), "--sim", "4", "--json"],
+        [sys.executable, "-m", "covphoto.cli", "fly", fast_mission_file(tmp_path / "m.toml"), "--sim", "2", "--json"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     deadline = time.monotonic() + 60
     seen = ""
@@ -210,23 +208,6 @@ def test_setpoint_stream_never_pauses_when_the_controller_is_slow():
         assert modes[k + 1] == "AUTO.LOITER", modes  # left only when told to hold
 
 
-@pytest.mark.slow
-def test_low_battery_sends_that_vehicle_home_and_the_rest_carry_on():
-    cfg = fast_mission()
-    layout = sim_layout(cfg, 4, seed=3)
-    result, fleet = fly_centralised(cfg, layout, sim_kw={"params": {"RTL_RETURN_ALT": 1.5}},
-                                    at=[(FLYING_S, lambda f: f.drain_battery(1, 0.0, level=0.18))])
-    v = result.vehicles["sys2"]
-    assert any(e.startswith("returning") for e in v["events"]), v["events"]
-    assert v["step"] == "done" and v["landed"] and not v["armed"]
-    assert "AUTO.RTL" in [m for _, m in fleet.vehicles[1].mode_log]
-    # it landed where it took off (to the PX4-like descent's drift)
-    assert np.linalg.norm(np.array(v["position"]) - layout[1]) < 1.0
-    assert result.converged and sorted(result.active) == ["sys1", "sys3", "sys4"]
-    assert len(result.captures) == 3
-    assert all(s["landed"] for s in result.vehicles.values())
-
-
 @pytest.mark.extended  # tests/agents runs agent processes
 @pytest.mark.slow
 def test_covphoto_agent_processes_fly_their_own_vehicles(mission_file):
@@ -249,20 +230,3 @@ def test_covphoto_agent_processes_fly_their_own_vehicles(mission_file):
     for r in res:
         assert r["converged"] and r["landed"] and r["step"] == "done" and len(r["captures"]) == 1
         assert r["min_separation"] >= FAST["min_separation"]
-
-
-@pytest.mark.slow
-def test_vehicle_that_leaves_offboard_is_put_back_once_then_held_and_landed():
-    cfg = fast_mission()
-    layout = sim_layout(cfg, 3, seed=4)
-    # a 1.6 s link cut: PX4 leaves OFFBOARD after COM_OF_LOSS_T = 1 s, the heartbeat gap stays under 3 s
-    cut = (lambda f: f.cut_link(0, 1.6))
-    result, fleet = fly_centralised(cfg, layout, at=[(FLYING_S, cut), (FLYING_S + 8.0, cut)])
-    ev = result.vehicles["sys1"]["events"]
-    assert any("switching back once" in e for e in ev), ev
-    assert any("under velocity control again" in e for e in ev), ev
-    assert any("left velocity control again: holding, then landing" in e for e in ev), ev
-    assert result.vehicles["sys1"]["step"] == "done" and result.vehicles["sys1"]["landed"]
-    modes = [m for _, m in fleet.vehicles[0].mode_log]
-    assert modes.count("OFFBOARD") == 2 and "AUTO.LAND" in modes
-    assert all(v["landed"] for v in result.vehicles.values())

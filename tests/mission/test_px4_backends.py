@@ -2,12 +2,17 @@
 hold, the frame tied once through GPS_GLOBAL_ORIGIN, arming as PX4 wants it, the camera probe, a lost vehicle.
 
 The same behaviour is checked on real PX4 SITL in ``tests/px4/``; here the emulator (every fidelity feature
-on: velocity lag, estimator noise, a moving HOME_POSITION, ARM rejected for 3 s after boot) stands in.
+on: velocity lag, estimator noise, a moving HOME_POSITION, ARM rejected for 3 s after boot) stands in.  The
+pymavlink backend's flight runs on virtual time (``virtual_fleet``: the emulator's memory transport); MAVSDK's
+over UDP in real time, as mavsdk_server is a real process.
 """
 
 from __future__ import annotations
 
+import contextlib
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +23,9 @@ from mission.link import MavLink
 from mission.mavlink_vehicle import CAMERA_COMPONENT, MavlinkVehicle
 from mission.offboard import camera_plan
 from mission.vehicle import GeoPoint, Phase
+
+sys.path.insert(0, str(Path(__file__).parent))
+from virtual_fleet import virtual_vehicles  # noqa: E402
 
 LAYOUT = np.array([[0.5, 0.5], [2.0, 0.5]])
 
@@ -51,54 +59,66 @@ def _open(fleet, backend: str):
     return vs, close_mavsdk
 
 
-def _fly_for(v, seconds: float, *, position=None, velocity=(0.0, 0.0)) -> list:
+def _fly_for(v, clock, seconds: float, *, position=None, velocity=(0.0, 0.0)) -> list:
     """Keep setting one setpoint for ``seconds`` (as a fleet loop would at 10 Hz); the states seen."""
     seen = []
-    t_end = time.monotonic() + seconds
-    while time.monotonic() < t_end:
+    t_end = clock.now() + seconds
+    while clock.now() < t_end:
         if position is None:
             v.set_velocity(np.array(velocity))
         else:
             v.set_setpoint(np.array(position), np.array(velocity))
         seen.append(v.state())
-        time.sleep(0.1)
+        clock.sleep(0.1)
     return seen
+
+
+@contextlib.contextmanager
+def _one_vehicle(backend: str, monkeypatch):
+    """One emulated vehicle and its clock: pymavlink's on virtual time (the backend's logic, through the
+    emulator's memory transport), MAVSDK's over UDP in real time (mavsdk_server is a real process)."""
+    if backend == "pymavlink":
+        with virtual_vehicles(LAYOUT[:1], monkeypatch) as ((v,), _, clock):
+            yield v, clock
+        return
+    with sim.SimFleet(1, layout=LAYOUT[:1], gcs_port=False) as fleet:
+        (v,), close = _open(fleet, backend)
+        try:
+            yield v, v.clock
+        finally:
+            close()
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
-def test_position_setpoints_hold_position_and_altitude_on_a_lagging_vehicle(backend):
+def test_position_setpoints_hold_position_and_altitude_on_a_lagging_vehicle(backend, monkeypatch):
     """Arm right after boot (ARM is rejected for 3 s), take off on the vehicle's own altitude although
     HOME_POSITION moves, fly to a position with PX4's position control, then velocity with z held."""
-    with sim.SimFleet(1, layout=LAYOUT[:1], gcs_port=False) as fleet:
-        (v,), close = _open(fleet, backend)
-        try:
-            v.connect(15.0)
-            s = v.state()
-            assert s.local_origin is not None  # tied through GPS_GLOBAL_ORIGIN, not HOME_POSITION
-            # the emulator's estimate wanders 0.2-0.3 m on the ground, as PX4's EKF does
-            assert np.linalg.norm(s.position - LAYOUT[0]) < 0.5 and abs(s.altitude) < 0.2
-            v.arm(30.0)
-            v.takeoff(2.0, 40.0)
-            assert abs(v.state().altitude - 2.0) < 0.3
-            v.start_velocity_control(10.0)
-            start = v.state().position
-            target = start + np.array([0.8, 0.6])  # 1 m away; zero feed-forward: only the position moves it
-            seen = _fly_for(v, 8.0, position=target)
-            end = seen[-1]
-            assert end.mode == "OFFBOARD"
-            # the emulator's hold wanders like PX4's (EKF error): near the target, not on it
-            assert np.linalg.norm(np.mean([s.position for s in seen[-30:]], axis=0) - target) < 0.4
-            assert max(abs(s.altitude - 2.0) for s in seen) < 0.3
-            p0 = end.position.copy()
-            seen = _fly_for(v, 3.0, velocity=(0.3, 0.0))  # velocity only: x, y velocity, z a position
-            assert seen[-1].position[0] - p0[0] > 0.4
-            assert max(abs(s.altitude - 2.0) for s in seen) < 0.3
-            v.land(40.0)
-            v.wait_disarmed(20.0)
-            assert v.state().landed and abs(v.state().altitude) < 0.2
-        finally:
-            close()
+    with _one_vehicle(backend, monkeypatch) as (v, clock):
+        v.connect(15.0)
+        s = v.state()
+        assert s.local_origin is not None  # tied through GPS_GLOBAL_ORIGIN, not HOME_POSITION
+        # the emulator's estimate wanders 0.2-0.3 m on the ground, as PX4's EKF does
+        assert np.linalg.norm(s.position - LAYOUT[0]) < 0.5 and abs(s.altitude) < 0.2
+        v.arm(30.0)
+        v.takeoff(2.0, 40.0)
+        assert abs(v.state().altitude - 2.0) < 0.3
+        v.start_velocity_control(10.0)
+        start = v.state().position
+        target = start + np.array([0.8, 0.6])  # 1 m away; zero feed-forward: only the position moves it
+        seen = _fly_for(v, clock, 8.0, position=target)
+        end = seen[-1]
+        assert end.mode == "OFFBOARD"
+        # the emulator's hold wanders like PX4's (EKF error): near the target, not on it
+        assert np.linalg.norm(np.mean([s.position for s in seen[-30:]], axis=0) - target) < 0.4
+        assert max(abs(s.altitude - 2.0) for s in seen) < 0.3
+        p0 = end.position.copy()
+        seen = _fly_for(v, clock, 3.0, velocity=(0.3, 0.0))  # velocity only: x, y velocity, z a position
+        assert seen[-1].position[0] - p0[0] > 0.4
+        assert max(abs(s.altitude - 2.0) for s in seen) < 0.3
+        v.land(40.0)
+        v.wait_disarmed(20.0)
+        assert v.state().landed and abs(v.state().altitude) < 0.2
 
 
 @pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])

@@ -21,6 +21,8 @@ from mission.outcome import Outcome, exit_status
 from mission.safety import SafetyLimits, fence_from_vertices
 from mission.supervisor import Observation, Supervisor, Tuning
 
+sys.path.insert(0, str(Path(__file__).parent))
+
 SQUARE = np.array([[0.0, 0.0], [6.0, 0.0], [6.0, 6.0], [0.0, 6.0]])
 RATE = 20.0
 
@@ -293,10 +295,15 @@ def test_summary_says_converged_once():
     assert summary_line(out) == "mission ended: failed (only 1 vehicle(s) connected) in 20.0 s"
 
 
-@pytest.mark.slow
-def test_agent_with_nothing_on_the_link_says_so_in_one_line(capfd):
-    """Issue 10: `agent --connect udpin://127.0.0.1:PORT --system-id 1` with nothing sending: a traceback."""
+def test_agent_with_nothing_on_the_link_says_so_in_one_line(capfd, monkeypatch):
+    """Issue 10: `agent --connect udpin://127.0.0.1:PORT --system-id 1` with nothing sending: a traceback.
+
+    The real command on a real socket; only its 20 s wait for a heartbeat passes at once (LeapClock).
+    """
     from covphoto.cli import main
+    from virtual_fleet import LeapClock
+
+    monkeypatch.setattr("mission.clock.MonotonicClock", LeapClock)
 
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", 0))

@@ -24,8 +24,9 @@ assert what the mission logic decides, not the exact figures.
 from __future__ import annotations
 
 import collections
+import contextlib
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -196,39 +197,76 @@ class MemoryLink:
                     h(m)
 
 
+@contextlib.contextmanager
+def virtual_vehicles(layout: np.ndarray, monkeypatch: Any, *, sim_kw: dict | None = None,
+                     at: Sequence[tuple[float, Callable[[sim.SimFleet], Any]]] = (), stream_rate_hz: float = 20.0,
+                     origin: bool = True) -> Iterator[tuple[list[Any], sim.SimFleet, VirtualClock]]:
+    """A memory-transport SimFleet at ``layout`` and one :class:`~mission.mavlink_vehicle.MavlinkVehicle` per
+    vehicle on a :class:`MemoryLink`, all on one :class:`VirtualClock` (``monkeypatch``: pytest's, to put the
+    backend's setpoint stream on that clock for this test).  Yields ``(vehicles, fleet, clock)``."""
+    from mission import mavlink_vehicle
+    from mission.mavlink_vehicle import MavlinkVehicle
+
+    kw = dict(gcs_port=False, transport="memory", **(sim_kw or {}))
+    fleet = sim.SimFleet(len(layout), layout=layout, **kw).start()
+    vehicles: list[Any] = []
+    try:
+        clock = VirtualClock(fleet, at=at)
+        streamers: dict[float, _Streamer] = {}
+        monkeypatch.setattr(mavlink_vehicle._Streamer, "get",
+                            classmethod(lambda cls, rate: streamers.setdefault(rate, _Streamer(clock, rate))))
+        home = GeoPoint(*fleet.home) if origin else None
+        vehicles = [MavlinkVehicle(MemoryLink(clock, fleet.port(i), f"memory://sys{e.sysid}"), e.sysid,
+                                   origin=home, clock=clock, stream_rate_hz=stream_rate_hz)
+                    for i, e in enumerate(fleet.endpoints)]
+        yield vehicles, fleet, clock
+    finally:
+        for v in vehicles:
+            v.close()
+        fleet.stop()
+
+
 def fly_virtual(cfg: MissionConfig, layout: np.ndarray, monkeypatch: Any, *, sim_kw: dict | None = None,
                 at: Sequence[tuple[float, Callable[[sim.SimFleet], Any]]] = (), after_s: float = 0.0,
                 **fleet_kw: Any):
     """Fly ``cfg`` with the real Fleet and pymavlink backend over a memory-transport SimFleet.
 
     The counterpart of :func:`flying.fly_centralised` (same arguments; ``at`` drills on virtual time;
-    ``monkeypatch`` is pytest's, to put the backend's setpoint stream on the virtual clock for this test).
-    Returns ``(FleetResult, SimFleet, VirtualClock)``; ``after_s`` more virtual seconds pass after the
-    mission (to see what the vehicles do next).
+    ``monkeypatch`` is pytest's, see :func:`virtual_vehicles`).  Returns ``(FleetResult, SimFleet,
+    VirtualClock)``; ``after_s`` more virtual seconds pass after the mission (to see what the vehicles do next).
     """
-    from mission import mavlink_vehicle
     from mission.fleet import Fleet
-    from mission.mavlink_vehicle import MavlinkVehicle
 
-    kw = dict(gcs_port=False, transport="memory", **(sim_kw or {}))
-    fleet = sim.SimFleet(len(layout), layout=layout, **kw).start()
-    try:
-        clock = VirtualClock(fleet, at=at)
-        streamers: dict[float, _Streamer] = {}
-        monkeypatch.setattr(mavlink_vehicle._Streamer, "get",
-                            classmethod(lambda cls, rate: streamers.setdefault(rate, _Streamer(clock, rate))))
+    rate = max(cfg.rate_hz, 10.0)  # as mission.backends.open_vehicles
+    with virtual_vehicles(layout, monkeypatch, sim_kw=sim_kw, at=at, stream_rate_hz=rate) as (vehicles, fleet, clock):
         cfg = cfg.with_overrides(origin=GeoPoint(*fleet.home), backend="pymavlink")
-        rate = max(cfg.rate_hz, 10.0)  # as mission.backends.open_vehicles
-        vehicles = [MavlinkVehicle(MemoryLink(clock, fleet.port(i), f"memory://sys{e.sysid}"), e.sysid,
-                                   origin=cfg.origin, clock=clock, stream_rate_hz=rate)
-                    for i, e in enumerate(fleet.endpoints)]
         # offload=False: the coverage child process would compute on real time beside a virtual loop
         result = Fleet(vehicles, cfg, build_coverage(cfg), clock=clock, offload=False, **fleet_kw).run()
         if after_s > 0:
             clock.run_for(after_s)
-        for v in vehicles:
-            v.close()
         return result, fleet, clock
-    finally:
-        fleet.stop()
 
+
+class LeapClock:
+    """A :class:`mission.clock.Clock` whose ``sleep`` returns at once and moves ``now`` on by the time asked.
+
+    For a single thread that only waits for something that never comes (a vehicle nobody runs): its
+    timeouts pass at once, the rest of the process (reader threads) keeps real time.
+    """
+
+    def __init__(self) -> None:
+        import time
+
+        self._mono = time.monotonic
+        self.skipped = 0.0
+
+    def now(self) -> float:
+        return self._mono() + self.skipped
+
+    def sleep(self, seconds: float) -> None:
+        self.skipped += max(0.0, seconds)
+
+    def unix(self) -> float:
+        import time
+
+        return time.time() + self.skipped
