@@ -15,8 +15,7 @@ from flying import fast_mission  # noqa: E402
 
 import sim  # noqa: E402
 from mission.clock import MonotonicClock  # noqa: E402
-from mission.config import VehicleConfig, build_coverage  # noqa: E402
-from mission.fleet import Fleet  # noqa: E402
+from mission.config import VehicleConfig  # noqa: E402
 from mission.link import MavLink  # noqa: E402
 from mission.mavlink_vehicle import MavlinkVehicle  # noqa: E402
 from mission.vehicle import GeoPoint, VehicleTimeout  # noqa: E402
@@ -25,35 +24,43 @@ LAYOUT = 4.0 * np.array([[0.3, 0.3], [1.2, 0.4], [0.7, 1.2]])  # the 6 m square 
 
 
 @pytest.mark.slow
-def test_three_vehicles_share_one_link_and_fly_a_mission():
-    cfg = fast_mission(controller="paper")
+def test_three_vehicles_share_one_link_each_on_its_own_telemetry_and_commands():
+    """One connection (a router's endpoint) for three vehicles: each is told apart by system id, in what it
+    hears (its own position, its own camera) and in what it is sent (an arm and a take-off reach only it).
+    The whole mission over separate links is flown by the Fleet in test_fleet_virtual and test_fly_sim."""
+    from mission.backends import open_vehicles
+    from mission.fleet import parallel
+
+    cfg = fast_mission()
     port = sim.free_udp_ports(1)[0]
-    fleet = sim.SimFleet(3, layout=LAYOUT, gcs_port=False)
+    # a quick take-off and landing: what is tested is where the commands go, not how PX4 flies them
+    fleet = sim.SimFleet(3, layout=LAYOUT, gcs_port=False, auto_modes="ideal", land_detect_s=0.2, prearm_delay=0.5,
+                         params={"COM_DISARM_LAND": 0.5})
     router = sim.Router.for_fleet(fleet, [("127.0.0.1", port)])
     with router, fleet:
         url = f"udpin://127.0.0.1:{port}"
         vcs = tuple(VehicleConfig(url, e.sysid) for e in fleet.endpoints)  # one URL for all three
         cfg = cfg.with_overrides(vehicles=vcs, origin=GeoPoint(*fleet.home))
-        from mission.backends import open_vehicles
-
-        clock = MonotonicClock()
-        vehicles, close = open_vehicles(cfg, clock)
+        vehicles, close = open_vehicles(cfg, MonotonicClock())
         try:
             assert len({id(v.link) for v in vehicles}) == 1  # one connection
-            result = Fleet(vehicles, cfg, build_coverage(cfg), clock=clock).run()
+            parallel(lambda v: v.connect(15.0), vehicles)
+            for v, start in zip(vehicles, LAYOUT):
+                # its own telemetry: at its own start (to the emulator's estimate wander), metres from the others
+                assert np.linalg.norm(v.state().position - start) < 0.8, (v.name, v.state().position, start)
+            assert parallel(lambda v: v.has_camera(5.0), vehicles) == [True, True, True]
+            one = vehicles[1]
+            one.arm(30.0)
+            one.takeoff(1.0, 30.0)
+            s = [v.state() for v in vehicles]
+            assert s[1].armed and s[1].altitude > 0.7
+            for k in (0, 2):  # the commands went to sys2 only
+                assert not s[k].armed and abs(s[k].altitude) < 0.3, (k, s[k])
+            one.land(30.0)
+            one.wait_disarmed(20.0)
+            assert one.state().landed
         finally:
             close()
-    assert result.converged and len(result.captures) == 3
-    assert {c.vehicle for c in result.captures} == {"sys1", "sys2", "sys3"}
-    for v in result.vehicles.values():
-        assert v["step"] == "done" and v["landed"] and not v["armed"]
-    # each vehicle was flown on its own telemetry: distinct, separated final positions, each landed where it held
-    final = np.array([result.final[n] for n in ("sys1", "sys2", "sys3")])
-    assert result.min_separation >= cfg.min_separation
-    for name, p in zip(("sys1", "sys2", "sys3"), final):
-        # a PX4-like vehicle drifts on its way down (its estimate wanders ~1 m in 20 s): well under the 1.8 m
-        # the filter keeps between two vehicles, so it is still told apart from the others
-        assert np.linalg.norm(np.array(result.vehicles[name]["position"]) - p) < 1.0
 
 
 def test_signing_key_is_required_by_a_signed_vehicle():
