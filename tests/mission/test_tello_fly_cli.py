@@ -1,5 +1,8 @@
 """`covphoto fly --backend tello` end to end: the console script flies three emulated Tellos.
 
+The one whole Tello mission of the default run (the Fleet, the Tello adapter, pads, video captures);
+``test_tello_mission.py`` flies the faults.
+
 The mission file is the one ``covphoto sim-tello --mission-out`` writes (its
 ``[tello]`` table validated by :func:`mission.tello.validate_tello_options`);
 ``mission.backends`` opens the drones through :func:`mission.tello.open_tello_vehicles`.
@@ -10,8 +13,10 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pytest
 
+from covphoto import Coverage, GaussianMixture, Region
 from covphoto.cli import main
 from sim.tello import EmulatedTello, TelloEmulator, grid_pads
 from sim.tello_cli import mission_toml
@@ -34,12 +39,30 @@ def test_covphoto_fly_backend_tello(tmp_path, capsys) -> None:
         path.write_text(text + "\n[convergence]\ntimeout_s = 40\n")
         status = main(["fly", str(path), "--backend", "tello", "--json"])
     out = json.loads(capsys.readouterr().out)
-    assert status == 0 and out["converged"] and out["mission"]["backend"] == "tello"
+    assert status == 0 and out["converged"] and out["reason"] == "converged" and out["mission"]["backend"] == "tello"
     assert all(v["step"] == "done" and v["landed"] for v in out["vehicles"].values())
-    assert [d.landings for d in drones] == [1, 1, 1] and not any(d.auto_landings for d in drones)
+    # every drone landed on its own land command: no auto-land, no emergency
+    for d in drones:
+        assert d.takeoffs == 1 and d.landings == 1 and d.auto_landings == 0 and d.emergencies == 0
+        assert d.altitude == 0.0 and not d.flying
+    # one photo per drone, from the video stream, at its pose
     assert len(out["captures"]) == 3 and all(c["ok"] for c in out["captures"])
+    for c in out["captures"]:
+        assert c["file_url"].startswith("file://") and (tmp_path / "photos").as_posix() in c["file_url"]
+        assert c["relative_alt"] == pytest.approx(1.0, abs=0.08)
     photos = sorted(p.name for p in (tmp_path / "photos").glob("*.png"))
     assert photos == ["tello1_001.png", "tello2_001.png", "tello3_001.png"]
-    final = out["final"]
+    # the final configuration: inside Q, apart by the safety filter's d_min + margin, and a far better
+    # coverage than where the drones started
+    final = np.array(out["final"])
+    m = out["mission"]
+    assert Region.rectangle(*BOUNDS).contains(final).all()
     d = min(math.dist(final[i], final[j]) for i in range(3) for j in range(i + 1, 3))
-    assert d >= 0.18
+    assert d >= 0.18 and out["min_separation"] >= m["min_separation"]
+    coverage = Coverage(Region.rectangle(*BOUNDS), GaussianMixture.preset("phi1"), 0.5)
+    assert out["costs"]["H_h"] < 0.3 * coverage.evaluate(np.array(STARTS)).H_h
+    # the adapter's pad-derived positions agree with where the emulator really left the drones (cm pads)
+    for k, dr in enumerate(drones):
+        assert np.allclose(final[k], dr.pos[:2], atol=0.03), (k, final[k], dr.pos)
+    # the rc stream never paused long while flying (20 Hz target)
+    assert out["max_stream_gap_s"] is not None and out["max_stream_gap_s"] < 0.2

@@ -1,4 +1,7 @@
-"""Three emulated Tellos flown through a whole coverage mission by the fleet loop.
+"""Three emulated Tellos flown through a coverage mission by the fleet loop, with lost and garbled replies.
+
+The whole mission without faults (captures, final positions, the rc stream) is flown by the console
+script in ``test_tello_fly_cli.py``.
 
 The fleet loop (``mission.fleet.Fleet``) and the Tello backend hook
 (``mission.tello.open_tello_vehicles``) are the code ``covphoto fly --backend
@@ -20,6 +23,7 @@ from mission.clock import MonotonicClock
 from mission.config import VehicleConfig, build_coverage, default_mission
 from mission.fleet import Fleet
 from mission.tello import open_tello_vehicles
+import sim.tello as simtello
 from sim.tello import EmulatedTello, Faults, TelloEmulator, grid_pads
 from sim.tello_video import FloorRenderer
 
@@ -60,52 +64,9 @@ def _emulator(faults=None, camera=True):
 
 
 @pytest.mark.slow
-def test_three_tellos_fly_the_coverage_mission(tmp_path) -> None:
-    emu, drones, pads = _emulator()
-    with emu:
-        cfg = _mission(emu, pads, tmp_path)
-        clock = MonotonicClock()
-        vehicles, close = open_tello_vehicles(cfg, clock)
-        try:
-            coverage = build_coverage(cfg)
-            result = Fleet(vehicles, cfg, coverage, clock=clock).run()
-        finally:
-            close()
-    out = result.to_dict()
-    assert result.converged and result.reason == "converged"
-    final = np.array([result.final[f"tello{k + 1}"] for k in range(3)])
-    # the final configuration: inside Q, apart by the safety filter's d_min + margin, and a far better
-    # coverage than where the drones started
-    assert Region.rectangle(*BOUNDS).contains(final).all()
-    d = np.linalg.norm(final[:, None] - final[None], axis=-1)[np.triu_indices(3, 1)]
-    assert d.min() >= cfg.min_separation + cfg.margin - 0.02
-    assert out["min_separation"] >= cfg.min_separation
-    start_cost = coverage.evaluate(np.array(STARTS)).H_h
-    assert out["costs"]["H_h"] < 0.3 * start_cost
-    # the adapter's pad-derived positions agree with where the emulator really left the drones (cm pads)
-    for k, dr in enumerate(drones):
-        assert np.allclose(final[k], dr.pos[:2], atol=0.03), (k, final[k], dr.pos)
-    # every drone landed on its own land command: no auto-land, no emergency
-    for name, v in out["vehicles"].items():
-        assert v["step"] == "done" and v["landed"], (name, v)
-    for dr in drones:
-        assert dr.takeoffs == 1 and dr.landings == 1
-        assert dr.auto_landings == 0 and dr.emergencies == 0
-        assert dr.altitude == 0.0 and not dr.flying
-    # one photo per drone, from the video stream, at its pose
-    caps = out["captures"]
-    assert len(caps) == 3 and all(c["ok"] for c in caps)
-    for c in caps:
-        assert c["file_url"].startswith("file://")
-        path = c["file_url"][len("file://") :]
-        assert (tmp_path / "captures").as_posix() in path
-        assert c["relative_alt"] == pytest.approx(1.0, abs=0.08)
-    # the rc stream never paused long while flying (20 Hz target)
-    assert out["max_stream_gap_s"] is not None and out["max_stream_gap_s"] < 0.2
-
-
-@pytest.mark.slow
-def test_bad_and_lost_replies_and_a_drone_that_stops_answering(tmp_path) -> None:
+def test_bad_and_lost_replies_and_a_drone_that_stops_answering(tmp_path, monkeypatch) -> None:
+    # the SDK's 15 s auto-land, shortened (still well beyond the adapter's 5 s keepalive) to wait less for it
+    monkeypatch.setattr(simtello, "AUTO_LAND_AFTER", 8.0)
     # every drone loses a fifth of its replies and garbles a tenth; tello3 goes silent mid-flight
     faults = {k: Faults(drop_reply=0.2, garbage_reply=0.1) for k in range(3)}
     emu, drones, pads = _emulator(faults, camera=False)
@@ -124,7 +85,7 @@ def test_bad_and_lost_replies_and_a_drone_that_stops_answering(tmp_path) -> None
         try:
             result = Fleet(vehicles, cfg, build_coverage(cfg), clock=clock, on_cycle=on_cycle).run()
             out = result.to_dict()
-            # the silent drone was dropped; nobody kept it in the air: its own 15 s auto-land takes it down
+            # the silent drone was dropped; nobody kept it in the air: its own auto-land takes it down
             deadline = time.monotonic() + 25.0
             while drones[2].flying and time.monotonic() < deadline:
                 time.sleep(0.2)
