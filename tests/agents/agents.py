@@ -115,9 +115,18 @@ def min_pair_distance(P: np.ndarray) -> float:
     return float(d[np.triu_indices(len(P), 1)].min())
 
 
-def centralised(cfg, layout: np.ndarray, sim_kw=None):
-    """``covphoto fly``'s Fleet over a SimFleet from the same start: (FleetResult, final (n, 2) in sysid order)."""
-    res, _ = fly_centralised(cfg, layout, sim_kw=sim_kw)
+def centralised(cfg, layout: np.ndarray, sim_kw=None, monkeypatch=None):
+    """``covphoto fly``'s Fleet over a SimFleet from the same start: (FleetResult, final (n, 2) in sysid order).
+
+    With pytest's ``monkeypatch`` the Fleet flies on virtual time (``virtual_fleet.fly_virtual``: the same
+    Fleet and backend, the emulator in memory), in seconds; without it, in real time over UDP.
+    """
+    if monkeypatch is not None:
+        from virtual_fleet import fly_virtual
+
+        res, _, _ = fly_virtual(cfg, layout, monkeypatch, sim_kw=sim_kw)
+    else:
+        res, _ = fly_centralised(cfg, layout, sim_kw=sim_kw)
     names = sorted(res.final, key=lambda s: int(s[3:]))
     return res, np.array([res.final[k] for k in names])
 

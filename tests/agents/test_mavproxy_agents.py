@@ -47,14 +47,14 @@ def flight(n: int, seed: int):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("n", [pytest.param(6, marks=[pytest.mark.agents6, pytest.mark.extended]), 3])
-def test_agents_over_mavproxy_reach_the_centralised_h_h(n, mavproxy):
+def test_agents_over_mavproxy_reach_the_centralised_h_h(n, mavproxy, monkeypatch):
     cfg, layout, kw = flight(n, seed=1)
     run = fly_agents(cfg, layout, TIMEOUT_S, sim_kw=kw, mavproxy=mavproxy)
     F = check_agents(run, cfg, range(n))
     for r in run.results:  # the refined stage ran, from the agreed time
         assert any("refining H_h (stage 2)" in line for line in run.logs[int(r["name"][3:]) - 1].splitlines())
         assert r["neighbours"] == sorted(set(range(1, n + 1)) - {int(r["name"][3:])})
-    res, Fc = centralised(cfg, layout, sim_kw=kw)
+    res, Fc = centralised(cfg, layout, sim_kw=kw, monkeypatch=monkeypatch)  # the baseline, on virtual time
     assert res.converged
     cov = build_coverage(cfg)
     h_dec, h_cen = cov.evaluate(F).H_h, cov.evaluate(Fc).H_h
