@@ -213,7 +213,8 @@ class Fleet:
                         pts.append(s.position)
             if len(pts) >= 2:
                 self.min_separation = min(self.min_separation, min_pairwise_distance(np.array(pts)))
-            self._monitor_stop.wait(0.05)
+            # on the injected clock, so a fleet on virtual time is sampled at 20 Hz of its own time
+            self.clock.sleep(0.05)
 
     # -- the mission ----------------------------------------------------------------------
 

@@ -20,6 +20,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from flying import fast_mission, fast_mission_file  # noqa: E402
 from virtual_fleet import fly_virtual  # noqa: E402
 
+from mission.config import build_coverage  # noqa: E402
 from mission.fly import build_config, configure, sim_layout  # noqa: E402
 from mission.outcome import EXIT_TIMEOUT, Outcome, exit_status  # noqa: E402
 
@@ -39,11 +40,13 @@ def assert_all_down(result, expect_dropped=()) -> None:
 
 def test_whole_mission_converges_captures_and_lands(monkeypatch):
     cfg = fast_mission()
-    result, fleet, _ = fly_virtual(cfg, sim_layout(cfg, 3, seed=4), monkeypatch)
+    layout = sim_layout(cfg, 3, seed=4)
+    result, fleet, _ = fly_virtual(cfg, layout, monkeypatch)
     assert result.outcome is Outcome.CONVERGED and result.converged and result.reason == "converged"
     assert_all_down(result)
     assert len(result.captures) == 3 and all(c.ok for c in result.captures)
-    assert result.costs["H_h"] < result.costs["grid_H_h"]  # the uniform grid of three is the baseline
+    assert result.min_separation >= cfg.min_separation
+    assert result.costs["H_h"] < 0.7 * build_coverage(cfg).evaluate(layout).H_h  # far better than at the start
     for v in fleet.vehicles:  # none fell out of OFFBOARD on its own: it left when told to hold
         modes = [m for _, m in v.mode_log]
         assert modes[modes.index("OFFBOARD") + 1] == "AUTO.LOITER", modes
@@ -61,7 +64,8 @@ def test_killed_vehicle_is_dropped_and_the_rest_converge_and_capture(monkeypatch
     assert_all_down(result, expect_dropped={"sys3"})
     assert len(result.captures) == 4 and "sys3" not in {c.vehicle for c in result.captures}
     assert result.min_separation >= cfg.min_separation
-    assert result.costs["H_h"] < result.costs["grid_H_h"]  # the four re-covered Q: better than four on the grid
+    # the four re-covered Q: far better than where they started
+    assert result.costs["H_h"] < 0.7 * build_coverage(cfg).evaluate(np.delete(layout, 2, axis=0)).H_h
 
 
 def test_low_battery_sends_that_vehicle_home_and_the_rest_carry_on(monkeypatch):

@@ -25,7 +25,9 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import sys
 import threading
+import time
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
@@ -57,34 +59,62 @@ class VirtualClock:
         self.fleet = fleet
         self.tick = tick
         self._cv = threading.Condition(threading.RLock())
-        self._sleepers: dict[int, float] = {}
-        self._next = 0
+        self._sleepers: dict[int, float] = {}  # thread id -> the time it sleeps until
+        self._participants: set[int] = set()  # threads that have slept on this clock
         self.links: list[MemoryLink] = []
         self._streams: dict[int, tuple[Any, float]] = {}  # id(vehicle) -> (vehicle, next due)
         self.stream_period = 0.05
         self._drills = sorted(((fleet.now() + t, k, fn) for k, (t, fn) in enumerate(at)), key=lambda d: d[:2])
 
     def now(self) -> float:
+        # a thread that reads this clock takes part in its time (its work between two sleeps takes none);
         # lock-free: handlers call it while holding their vehicle's lock
+        self._participants.add(threading.get_ident())
         return self.fleet.now()
 
     def sleep(self, seconds: float) -> None:
+        me = threading.get_ident()
         with self._cv:
+            self._participants.add(me)
             target = self.now() + max(0.0, seconds)
-            me = self._next
-            self._next += 1
             self._sleepers[me] = target
+            self._cv.notify_all()
+            waited_since = None
             try:
                 while self.now() < target - _EPS:
                     if target > min(self._sleepers.values()) + _EPS:
                         # another thread is due first: it moves time; wake when it has
                         self._cv.wait(0.05)
                         continue
+                    if self._someone_computing():
+                        # a thread of the fleet is between two sleeps: its work takes no virtual time.  A real
+                        # second of waiting is the guard against one blocked where this cannot see it.
+                        waited_since = waited_since or time.monotonic()
+                        if time.monotonic() - waited_since < 1.0:
+                            self._cv.wait(0.001)
+                            continue
+                    waited_since = None
                     self._advance(min(target, self.now() + self.tick))
                     self._cv.notify_all()
             finally:
                 del self._sleepers[me]
                 self._cv.notify_all()
+
+    def _someone_computing(self) -> bool:
+        """Is a thread that sleeps on this clock running now (not asleep here, not blocked in a wait or join)?"""
+        frames = sys._current_frames()
+        for tid in list(self._participants):
+            if tid in self._sleepers:
+                continue
+            f = frames.get(tid)
+            if f is None:  # ended
+                self._participants.discard(tid)
+                continue
+            # blocked in Thread.join, Event.wait or Condition.wait (not merely in Event.is_set, say)
+            if not (f.f_code.co_filename.endswith("threading.py")
+                    and f.f_code.co_name in ("wait", "join", "_wait_for_tstate_lock")):
+                return True
+        return False
 
     def run_for(self, seconds: float) -> None:
         """Let ``seconds`` pass (the test's own thread, e.g. after the mission, to watch the vehicles)."""
@@ -237,11 +267,24 @@ def fly_virtual(cfg: MissionConfig, layout: np.ndarray, monkeypatch: Any, *, sim
     """
     from mission.fleet import Fleet
 
+    coverage = build_coverage(cfg)
+    # compile the kernels first (the console script loads them from numba's cache in 0.2 s): a first
+    # controller step that compiles for seconds would be a stall no real flight has
+    from mission.controller import FleetController
+
+    warm = FleetController(coverage, cfg.gain, cfg.max_speed, cfg.controller, cfg.refine_softness, cfg.refine_speed,
+                           cfg.refine_decay_s, cfg.rate_hz)
+    P = np.asarray(layout, float)
+    while True:  # every stage once
+        warm(P)
+        if not warm.advance():
+            break
+    coverage.evaluate(P)
     rate = max(cfg.rate_hz, 10.0)  # as mission.backends.open_vehicles
     with virtual_vehicles(layout, monkeypatch, sim_kw=sim_kw, at=at, stream_rate_hz=rate) as (vehicles, fleet, clock):
         cfg = cfg.with_overrides(origin=GeoPoint(*fleet.home), backend="pymavlink")
         # offload=False: the coverage child process would compute on real time beside a virtual loop
-        result = Fleet(vehicles, cfg, build_coverage(cfg), clock=clock, offload=False, **fleet_kw).run()
+        result = Fleet(vehicles, cfg, coverage, clock=clock, offload=False, **fleet_kw).run()
         if after_s > 0:
             clock.run_for(after_s)
         return result, fleet, clock
