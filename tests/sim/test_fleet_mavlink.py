@@ -287,6 +287,9 @@ def test_offboard_denied_without_setpoints_then_failsafe_when_they_stop(fleet, c
     assert client.command(ml.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ml.MAV_RESULT_ACCEPTED
     assert client.command(ml.MAV_CMD_NAV_TAKEOFF, *([math.nan] * 7)) == ml.MAV_RESULT_ACCEPTED
     assert to_loiter(client) is not None
+    client.setpoints(0.1)  # a stream only 0.1 s old is not enough (PX4 wants it for a second first)
+    assert client.command(ml.MAV_CMD_DO_SET_MODE, 129, px4.MAIN_OFFBOARD) == ml.MAV_RESULT_DENIED
+    assert any("Offboard denied" in t for _, _, t in fleet.vehicles[0].statustexts)
     client.setpoints(1.3)
     assert client.command(ml.MAV_CMD_DO_SET_MODE, 129, px4.MAIN_OFFBOARD) == ml.MAV_RESULT_ACCEPTED
     client.setpoints(0.5, vn=1.0)

@@ -1,14 +1,17 @@
 """MAVSDK (a client nobody here wrote) flies the simulated PX4 vehicles.
 
 Every test runs on 127.0.0.1 with free ports; MAVSDK needs real-time message
-timing, so these take a few seconds each.
+timing, so these take a few seconds each.  The emulator's rules that a client
+meets (OFFBOARD denied without a setpoint stream or with one too young, the
+failsafe when it stops, unsigned commands refused under signing) are checked on
+virtual time, at the MAVLink level, in ``test_fleet_mavlink.py``; MAVSDK's own
+backend flies them in ``tests/mission/test_px4_backends.py``.
 """
 
 from __future__ import annotations
 
 import asyncio
 import math
-import os
 import socket
 import time
 
@@ -17,10 +20,8 @@ import pytest
 mavsdk_asyncio = pytest.importorskip("mavsdk.asyncio")
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
-from mavsdk.asyncio.plugins.offboard import OffboardAsync, OffboardError, VelocityNedYaw  # noqa: E402
+from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityNedYaw  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
-from mavsdk.plugins.action import ActionError  # noqa: E402
-from mavsdk.plugins.offboard import OffboardResult  # noqa: E402
 from mavsdk.plugins.telemetry import FlightMode, LandedState  # noqa: E402
 
 from sim import SimFleet  # noqa: E402
@@ -31,7 +32,6 @@ pytestmark = pytest.mark.slow
 # the airframe, the estimate, the pre-flight checks and the failsafes stay PX4-like.
 FAST = {"COM_DISARM_LAND": 0.5, "MPC_TKO_SPEED": 3.0, "MPC_LAND_SPEED": 2.0, "MIS_TAKEOFF_ALT": 2.5,
         "MPC_TKO_RAMP_T": 1.0, "MPC_LAND_CRWL": 2.0}
-KEY = bytes(range(100, 132))
 EARTH = 6378137.0
 
 
@@ -126,93 +126,6 @@ def test_mavsdk_discovers_and_flies_several_vehicles_end_to_end():
         assert [v.armed for v in fleet.vehicles] == [False, False, False]
         assert not fleet.vehicles[1].has_flown and fleet.vehicles[0].has_flown
         assert fleet.error is None
-
-
-def test_mavsdk_offboard_start_fails_without_a_setpoint_stream():
-    with SimFleet(1, params=FAST) as fleet:
-        async def main():
-            async with Mavsdk(gcs_config()) as m:
-                await m.add_any_connection(fleet.endpoints[0].mavsdk_url)
-                system = (await systems_by_id(m, {1}))[1]
-                tel = await ready(system)
-                await arm_and_take_off(system, tel)
-                off = OffboardAsync(system)
-                with pytest.raises(OffboardError) as no_sp:
-                    await off.start()
-                await off.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
-                with pytest.raises(OffboardError) as too_soon:  # the stream is only milliseconds old
-                    await off.start()
-                mode = await first(tel.subscribe_flight_mode())
-                return no_sp.value.result, too_soon.value.result, mode
-        no_sp, too_soon, mode = run(main())
-        assert no_sp in (OffboardResult.NO_SETPOINT_SET, OffboardResult.COMMAND_DENIED)
-        assert too_soon == OffboardResult.COMMAND_DENIED
-        assert mode == FlightMode.HOLD
-        assert any("Offboard denied" in t for _, _, t in fleet.vehicles[0].statustexts)
-
-
-def test_stopping_the_setpoint_stream_triggers_the_failsafe():
-    with SimFleet(1, params=FAST) as fleet:
-        ep = fleet.endpoints[0]
-
-        async def main():
-            async with Mavsdk(gcs_config()) as ground:  # a second client on the ground-station port
-                await ground.add_any_connection(f"udpin://0.0.0.0:{ep.gcs_port}")
-                gsys = (await systems_by_id(ground, {1}))[1]
-                gtel = TelemetryAsync(gsys)
-                texts: list[str] = []
-
-                async def listen():
-                    async for st in gtel.subscribe_status_text():
-                        texts.append(st.text)
-                listener = asyncio.ensure_future(listen())
-                async with Mavsdk(gcs_config()) as pilot:
-                    await pilot.add_any_connection(ep.mavsdk_url)
-                    system = (await systems_by_id(pilot, {1}))[1]
-                    tel = await ready(system)
-                    await arm_and_take_off(system, tel)
-                    await start_offboard(system)
-                    await first(gtel.subscribe_flight_mode(), lambda f: f == FlightMode.OFFBOARD)
-                # the pilot is gone: its 20 Hz setpoint stream stopped
-                t0 = time.monotonic()
-                await first(gtel.subscribe_flight_mode(), lambda f: f == FlightMode.HOLD, timeout=5.0)
-                elapsed = time.monotonic() - t0
-                await asyncio.sleep(0.3)
-                listener.cancel()
-                return texts, elapsed
-        texts, elapsed = run(main())
-        assert any("offboard" in t.lower() and "failsafe" in t.lower() for t in texts), texts
-        assert 0.5 <= elapsed <= 3.0  # COM_OF_LOSS_T = 1 s
-        assert fleet.vehicles[0].in_air and fleet.vehicles[0].armed
-
-
-def test_unsigned_mavsdk_commands_are_refused_when_signing_is_on():
-    os.environ["MAVLINK20"] = "1"
-    from pymavlink import mavutil
-
-    with SimFleet(1, signing_key=KEY, params=FAST) as fleet:
-        ep = fleet.endpoints[0]
-
-        async def main():
-            async with Mavsdk(gcs_config()) as m:
-                await m.add_any_connection(ep.mavsdk_url)
-                system = (await systems_by_id(m, {1}))[1]
-                tel = await ready(system)  # signed telemetry is readable
-                with pytest.raises(ActionError):
-                    await ActionAsync(system).arm()
-                return await first(tel.subscribe_armed())
-        assert run(main()) is False
-        assert fleet.stats(0)["rx_bad_signature"] > 0
-        # a pymavlink client with the key is obeyed
-        conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{ep.gcs_port}", source_system=246, dialect="common")
-        try:
-            conn.setup_signing(KEY, sign_outgoing=True)
-            assert conn.wait_heartbeat(timeout=5) is not None
-            conn.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
-            ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=3)
-            assert ack is not None and ack.result == 0 and fleet.vehicles[0].armed
-        finally:
-            conn.close()
 
 
 def test_garbage_on_the_port_changes_nothing_in_an_offboard_flight():
