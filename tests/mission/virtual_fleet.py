@@ -256,6 +256,24 @@ def virtual_vehicles(layout: np.ndarray, monkeypatch: Any, *, sim_kw: dict | Non
         fleet.stop()
 
 
+def warm_kernels(cfg: MissionConfig, coverage: Any, layout: np.ndarray) -> None:
+    """Compile the coverage kernels before a flight on virtual time.
+
+    The console script loads them from numba's cache in 0.2 s; a first controller step that compiles for
+    seconds (the library compiles in memory) would be a stall no real flight has.
+    """
+    from mission.controller import FleetController
+
+    warm = FleetController(coverage, cfg.gain, cfg.max_speed, cfg.controller, cfg.refine_softness, cfg.refine_speed,
+                           cfg.refine_decay_s, cfg.rate_hz)
+    P = np.asarray(layout, float)
+    while True:  # every stage once
+        warm(P)
+        if not warm.advance():
+            break
+    coverage.evaluate(P)
+
+
 def fly_virtual(cfg: MissionConfig, layout: np.ndarray, monkeypatch: Any, *, sim_kw: dict | None = None,
                 at: Sequence[tuple[float, Callable[[sim.SimFleet], Any]]] = (), after_s: float = 0.0,
                 **fleet_kw: Any):
@@ -268,18 +286,7 @@ def fly_virtual(cfg: MissionConfig, layout: np.ndarray, monkeypatch: Any, *, sim
     from mission.fleet import Fleet
 
     coverage = build_coverage(cfg)
-    # compile the kernels first (the console script loads them from numba's cache in 0.2 s): a first
-    # controller step that compiles for seconds would be a stall no real flight has
-    from mission.controller import FleetController
-
-    warm = FleetController(coverage, cfg.gain, cfg.max_speed, cfg.controller, cfg.refine_softness, cfg.refine_speed,
-                           cfg.refine_decay_s, cfg.rate_hz)
-    P = np.asarray(layout, float)
-    while True:  # every stage once
-        warm(P)
-        if not warm.advance():
-            break
-    coverage.evaluate(P)
+    warm_kernels(cfg, coverage, layout)
     rate = max(cfg.rate_hz, 10.0)  # as mission.backends.open_vehicles
     with virtual_vehicles(layout, monkeypatch, sim_kw=sim_kw, at=at, stream_rate_hz=rate) as (vehicles, fleet, clock):
         cfg = cfg.with_overrides(origin=GeoPoint(*fleet.home), backend="pymavlink")

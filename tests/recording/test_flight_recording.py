@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import threading
+from pathlib import Path
 from urllib.parse import urlparse
 
 import numpy as np
@@ -21,6 +23,7 @@ from rerun.chunk import RrdReader
 from covphoto import cli, recording
 
 pytest.importorskip("mission.fly")
+sys.path.insert(0, str(Path(__file__).parent.parent / "mission"))
 
 
 def _observe(rec: recording.Recorder, fleet, clock, t0: float, stop: threading.Event, hz: float) -> None:
@@ -47,16 +50,19 @@ def _observe(rec: recording.Recorder, fleet, clock, t0: float, stop: threading.E
                 rec.log_event(t, f"{s.name} dropped: {r.error}", "WARN", vehicle=s.name, kind="dropped")
         if done:
             return
-        stop.wait(1.0 / hz)
+        clock.sleep(1.0 / hz)
 
 
-@pytest.mark.slow
-def test_simulated_flight_recording_agrees_with_the_fleet(tmp_path, capsys):
-    from mission.backends import open_vehicles
-    from mission.clock import MonotonicClock
+def test_simulated_flight_recording_agrees_with_the_fleet(tmp_path, capsys, monkeypatch):
+    """On virtual time (``virtual_fleet``: the same Fleet and pymavlink backend, the emulator in memory, its
+    cameras imaging the mission's world as ``covphoto fly --sim`` does); ``covphoto fly`` records a real-time
+    flight by itself in test_fly_images and test_fly_cli_records_by_itself_and_inspect_agrees."""
+    from covphoto.commands.fly import MISSION_WORLD, _renderer
     from mission.config import build_coverage, default_mission
     from mission.fleet import Fleet
-    from covphoto.commands.fly import simulated_fleet
+    from mission.fly import sim_layout
+    from mission.vehicle import GeoPoint
+    from virtual_fleet import virtual_vehicles, warm_kernels
 
     rrd = tmp_path / "fly.rrd"
     parser = argparse.ArgumentParser()
@@ -65,7 +71,8 @@ def test_simulated_flight_recording_agrees_with_the_fleet(tmp_path, capsys):
 
     cfg = default_mission().with_overrides(converge_timeout_s=15.0)
     coverage = build_coverage(cfg)
-    clock = MonotonicClock()
+    layout = sim_layout(cfg, 3)
+    warm_kernels(cfg, coverage, layout)
     stop = threading.Event()
     rec.log_region(cfg.vertices)
     rec.log_density(coverage.density, coverage.region)
@@ -77,21 +84,22 @@ def test_simulated_flight_recording_agrees_with_the_fleet(tmp_path, capsys):
                      labels=info["names"])
         cycle["k"] += 1
 
-    with simulated_fleet(3, cfg) as (_sim, cfg):
-        vehicles, close = open_vehicles(cfg, clock)
+    sim_kw = {"renderer": _renderer(MISSION_WORLD, cfg, 800, 0)}
+    with virtual_vehicles(layout, monkeypatch, sim_kw=sim_kw, stream_rate_hz=max(cfg.rate_hz, 10.0)) as (
+            vehicles, sim_fleet, clock):
+        cfg = cfg.with_overrides(origin=GeoPoint(*sim_fleet.home))
+        fleet = Fleet(vehicles, cfg, coverage, clock=clock, on_cycle=on_cycle, offload=False)
+        t0 = clock.now()
+        # the recording starts where the fleet's clock does (a PX4-like vehicle reports no position for
+        # its first second or two, so the first state sample comes later)
+        rec.log_event(0.0, "mission start", kind="mission")
+        observer = threading.Thread(target=_observe, args=(rec, fleet, clock, t0, stop, cfg.rate_hz), daemon=True)
+        observer.start()
         try:
-            fleet = Fleet(vehicles, cfg, coverage, clock=clock, on_cycle=on_cycle)
-            t0 = clock.now()
-            # the recording starts where the fleet's clock does (a PX4-like vehicle reports no position for
-            # its first second or two, so the first state sample comes later)
-            rec.log_event(0.0, "mission start", kind="mission")
-            observer = threading.Thread(target=_observe, args=(rec, fleet, clock, t0, stop, cfg.rate_hz), daemon=True)
-            observer.start()
             result = fleet.run()
         finally:
             stop.set()
             observer.join(timeout=5)
-            close()
     t_end = clock.now() - t0
     for c in result.captures:
         path = urlparse(c.file_url).path if c.file_url.startswith("file:") else c.file_url
