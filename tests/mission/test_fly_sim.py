@@ -26,6 +26,7 @@ from flying import FAST, PHI1_6M, SQUARE_6M, fast_mission, fast_mission_file, fl
 
 from covphoto.cli import main  # noqa: E402
 from mission.fly import sim_layout  # noqa: E402
+from mission.outcome import Outcome  # noqa: E402
 
 SQUARE = Region(SQUARE_6M)
 #: Drills start once the PX4-like fleet flies: it takes ~12 s to pass its pre-arm checks, climb and start OFFBOARD.
@@ -195,12 +196,16 @@ def test_setpoint_stream_never_pauses_when_the_controller_is_slow():
     from mission.config import build_coverage
     from mission.controller import FleetController
 
-    cfg = fast_mission(controller="paper")
+    # 10 s of control with a stall every fifth step is the test (convergence is test_fleet_virtual's); the
+    # timeout then holds and lands everyone, as convergence would
+    cfg = fast_mission(controller="paper", converge_timeout_s=10.0)
     layout = sim_layout(cfg, 3, seed=2)
     slow = SlowController(FleetController(build_coverage(cfg), cfg.gain, cfg.max_speed, "paper"))
     result, fleet = fly_centralised(cfg, layout, controller=slow)
     assert slow.stalled >= 5
-    assert result.converged and result.max_stream_gap_s < 0.2
+    assert result.outcome in (Outcome.TIMEOUT, Outcome.CONVERGED) and result.flight_s >= 5.0
+    assert result.max_stream_gap_s < 0.2
+    assert all(v["landed"] for v in result.vehicles.values())
     # the vehicles agree: none ever fell out of OFFBOARD (PX4 would after COM_OF_LOSS_T without setpoints)
     for v in fleet.vehicles:
         modes = [m for _, m in v.mode_log]
