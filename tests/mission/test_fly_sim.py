@@ -201,7 +201,10 @@ def test_setpoint_stream_never_pauses_when_the_controller_is_slow():
     cfg = fast_mission(controller="paper", converge_timeout_s=10.0)
     layout = sim_layout(cfg, 3, seed=2)
     slow = SlowController(FleetController(build_coverage(cfg), cfg.gain, cfg.max_speed, "paper"))
-    result, fleet = fly_centralised(cfg, layout, controller=slow)
+    # quicker pre-flight checks, take-off and landing than PX4's: only the wait is saved
+    quick = {"COM_DISARM_LAND": 0.5, "MPC_TKO_SPEED": 3.0, "MPC_LAND_SPEED": 2.0, "MPC_TKO_RAMP_T": 1.0,
+             "MPC_LAND_CRWL": 2.0}
+    result, fleet = fly_centralised(cfg, layout, controller=slow, sim_kw={"params": quick, "prearm_delay": 0.5})
     assert slow.stalled >= 5
     assert result.outcome in (Outcome.TIMEOUT, Outcome.CONVERGED) and result.flight_s >= 5.0
     assert result.max_stream_gap_s < 0.2
