@@ -81,11 +81,7 @@ def _one_vehicle(backend: str, monkeypatch):
         with virtual_vehicles(LAYOUT[:1], monkeypatch) as ((v,), _, clock):
             yield v, clock
         return
-    # quicker take-off and landing than PX4's (only the wait is saved: the airframe, the estimate, the
-    # pre-flight checks and the moving home stay PX4-like; the virtual flight keeps PX4's speeds)
-    quick = {"COM_DISARM_LAND": 0.5, "MPC_TKO_SPEED": 3.0, "MPC_LAND_SPEED": 2.0, "MPC_TKO_RAMP_T": 1.0,
-             "MPC_LAND_CRWL": 2.0}
-    with sim.SimFleet(1, layout=LAYOUT[:1], gcs_port=False, params=quick) as fleet:
+    with sim.SimFleet(1, layout=LAYOUT[:1], gcs_port=False) as fleet:
         (v,), close = _open(fleet, backend)
         try:
             yield v, v.clock

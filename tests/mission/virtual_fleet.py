@@ -16,9 +16,11 @@ depend on how loaded the machine is.  Only two things are replaced, both of them
   backend's real-time stream thread, whose own timing is proven on real time by
   ``test_setpoint_stream_never_pauses_when_the_controller_is_slow``).
 
-Threads of the fleet that compute do not stop time for the others (as on a real machine, a step that
-computes while another thread waits lets time pass), so two runs can differ by a few ticks; the tests
-assert what the mission logic decides, not the exact figures.
+A thread that has read the clock takes part in its time: while one computes between two sleeps
+(a controller step, a log line) time stands still for the others, so the work costs no virtual time,
+however slow the machine.  The order in which threads of the same instant run is the scheduler's, so two
+runs can differ by a tick; the tests assert what the mission logic decides, not exact figures.  The kernels
+are compiled before a flight (:func:`warm_kernels`), as the console script loads them from numba's cache.
 """
 
 from __future__ import annotations
