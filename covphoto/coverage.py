@@ -31,6 +31,7 @@ computed only on request: for display, logging and neighbour sets.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -157,6 +158,30 @@ class Coverage:
         self.phi = density(self.nodes)
         self.weights = self.areas * self.phi
         self.total_mass = float(self.weights.sum())
+
+    def with_density(self, density: GaussianMixture) -> Coverage:
+        """The same problem (Q, r, quadrature nodes) under another density phi.
+
+        A new value: phi is evaluated at the nodes again, the nodes themselves are
+        reused (they depend on Q alone), so this is cheap enough to call whenever an
+        estimate of phi changes (``density = "learn"``).
+
+        Examples
+        --------
+        >>> from covphoto import Region, GaussianMixture
+        >>> cov = Coverage(Region.rectangle(0, 0, 1.5, 1.5), GaussianMixture.preset("phi1"), radius=0.5)
+        >>> two = cov.with_density(GaussianMixture.preset("phi2"))
+        >>> two.density is not cov.density and two.radius == cov.radius
+        True
+        """
+        if not isinstance(density, GaussianMixture):
+            raise InputError("density must be a covphoto.GaussianMixture")
+        out = copy.copy(self)
+        out.density = density
+        out.phi = density(self.nodes)
+        out.weights = self.areas * out.phi
+        out.total_mass = float(out.weights.sum())
+        return out
 
     @staticmethod
     def _quadrature(region: Region, res: int) -> tuple[NDArray, NDArray, tuple[float, float]]:

@@ -221,6 +221,10 @@ class Samples:
             bins[key] = (sx + x, sy + y, sv + val, n + 1)
         return Samples(self.cell, MappingProxyType(bins))
 
+    def __reduce__(self) -> tuple:
+        # a mapping proxy does not pickle: the flight loop hands the learner to its worker process
+        return (_samples, (self.cell, dict(self.bins)))
+
     def __len__(self) -> int:
         """Number of sampled cells (the fit's N)."""
         return len(self.bins)
@@ -243,6 +247,10 @@ class Samples:
         P, _ = self.arrays()
         d2 = ((grid[:, None, :] - P[None, :, :]) ** 2).sum(-1)
         return float((d2.min(axis=1) <= radius**2).mean())
+
+
+def _samples(cell: float, bins: dict) -> Samples:
+    return Samples(cell, MappingProxyType(bins))
 
 
 @dataclass(frozen=True)
@@ -297,9 +305,23 @@ def observe(state: Learner, points: ArrayLike, values: ArrayLike) -> Learner:
 
 
 def refit_due(state: Learner) -> bool:
-    """True when enough new cells have been sampled since the last fit (and enough for any fit)."""
+    """True when enough new cells have been sampled since the last fit (and enough for any fit).
+
+    Once the samples have stalled (:func:`stalled`), any new cell is enough: no more will come,
+    and the estimate should hold what the last ones said.
+    """
     n = len(state.samples)
-    return n >= MIN_CELLS and n - state.cells_at_fit >= state.settings.refit_every
+    new = n - state.cells_at_fit
+    return n >= MIN_CELLS and (new >= state.settings.refit_every or (new > 0 and stalled(state)))
+
+
+def merge_fit(state: Learner, fitted: Learner) -> Learner:
+    """``state`` with the fit of ``fitted``, a refit of an earlier ``state`` (run elsewhere, e.g. a worker).
+
+    The samples added since that refit started are kept; they count for the next one.
+    """
+    return replace(state, estimate=fitted.estimate, fits=fitted.fits, cells_at_fit=fitted.cells_at_fit,
+                   changes=fitted.changes)
 
 
 def relative_change(a: GaussianMixture, b: GaussianMixture, grid: NDArray[np.float64]) -> float:
@@ -363,7 +385,8 @@ def settled(state: Learner) -> bool:
 
     Stopped moving: the last ``settle_fits`` refits each changed phi by less than
     ``settle_tol``; or, once the samples have stalled (no new cell, so no refit will
-    come), the last refit did (the first fit, from the prior, never counts).
+    come), the last refit did, or it already holds every sampled cell (nothing is left
+    that could move it).
     """
     s = state.settings
     if coverage(state) < s.coverage_goal or not state.changes:
@@ -371,7 +394,7 @@ def settled(state: Learner) -> bool:
     last = state.changes[-s.settle_fits:]
     if len(last) == s.settle_fits and all(c < s.settle_tol for c in last):
         return True
-    return stalled(state) and state.changes[-1] < s.settle_tol
+    return stalled(state) and (state.changes[-1] < s.settle_tol or state.cells_at_fit == len(state.samples))
 
 
 def step(state: Learner, points: ArrayLike, values: ArrayLike) -> Learner:

@@ -223,6 +223,59 @@ def count_features(images: list[str | os.PathLike], num_threads: int = 1, max_fe
     return counts
 
 
+#: Longest side (px) an image is shrunk to before :func:`feature_pixels` runs SIFT: what a density sample needs.
+SAMPLE_SIDE_PX = 400
+
+_SAMPLE_EXTRACTOR: Any = None
+
+
+def feature_pixels(path: str | os.PathLike, max_side: int = SAMPLE_SIDE_PX, max_features: int = 8192
+                   ) -> tuple[np.ndarray, tuple[int, int]]:
+    """SIFT keypoint positions of one image, for a density sample (``density = "learn"``).
+
+    The image is shrunk so that its longer side is at most ``max_side`` pixels before SIFT runs
+    (an 800 px image costs 0.3-0.8 s of SIFT, a 400 px one 0.07-0.17 s: phi learned in flight
+    counts features per sub-square of each footprint, it needs their density, not every one),
+    and the keypoints are scaled back to the full image's pixels.
+
+    Parameters
+    ----------
+    path : path-like
+        The image file.
+    max_side : int
+        Longest side SIFT sees (px); 0 keeps the full image.
+    max_features : int
+        SIFT's cap on keypoints (as :func:`count_features`).
+
+    Returns
+    -------
+    uv : ndarray, shape (K, 2)
+        Keypoint centres (x right, y down) in the full image's pixels (COLMAP's convention:
+        pixel centres at +0.5); empty for an unreadable image.
+    size : tuple of int
+        The full image's (width, height); (0, 0) when unreadable.
+    """
+    import pycolmap
+
+    global _SAMPLE_EXTRACTOR
+    colmap_logging()
+    bitmap = pycolmap.Bitmap.read(str(path), False) if Path(path).is_file() else None
+    if bitmap is None or bitmap.is_empty:
+        return np.zeros((0, 2)), (0, 0)
+    w, h = int(bitmap.width), int(bitmap.height)
+    scale = 1.0
+    if max_side and max(w, h) > max_side:
+        scale = max_side / max(w, h)
+        bitmap.rescale(max(1, round(w * scale)), max(1, round(h * scale)))
+    if _SAMPLE_EXTRACTOR is None:  # one extractor per process: creating it costs more than a small image
+        _SAMPLE_EXTRACTOR = pycolmap.FeatureExtractor.create(_extraction_options(1, max_features),
+                                                             device=pycolmap.Device.cpu)
+    keypoints, _ = _SAMPLE_EXTRACTOR.extract(bitmap)
+    uv = np.array([[k.x, k.y] for k in keypoints], float).reshape(-1, 2)
+    sx, sy = w / bitmap.width, h / bitmap.height
+    return uv * [sx, sy], (w, h)
+
+
 def _empty(n: int, names: list[str], message: str, t0: float, features: dict[str, int] | None = None
            ) -> ReconstructionResult:
     return ReconstructionResult(images=n, points=0, registered=0, discarded=n, discarded_images=tuple(names),

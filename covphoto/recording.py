@@ -601,8 +601,9 @@ class Recorder:
         self._send_blueprint()
 
     @_deferred
-    def log_density(self, phi: Callable[[np.ndarray], np.ndarray], region: Any, resolution: int = 61) -> None:
-        """Log the density phi over the region as a colour-mapped mesh (static).
+    def log_density(self, phi: Callable[[np.ndarray], np.ndarray], region: Any, resolution: int = 61,
+                    time: float | None = None) -> None:
+        """Log the density phi over the region as a colour-mapped mesh (static, or at ``time``).
 
         Parameters
         ----------
@@ -612,6 +613,9 @@ class Recorder:
             A ``Region`` (``bounds``, ``contains``, ``vertices``).
         resolution
             Grid nodes per side.
+        time
+            Seconds on the ``time`` timeline: the density as it was then (phi learned in flight:
+            the estimate evolving over the map; log every version with a time, none static).
         """
         if not self.enabled:
             return
@@ -630,6 +634,8 @@ class Recorder:
         inside = np.asarray(region.contains(Q), dtype=bool)
         tris = tris[inside[tris].all(axis=1)]
         z = np.full(len(Q), -0.002)  # just below the map plane so that lines on it stay visible
+        if time is not None:
+            self._set_time(None, time)
         self.stream.log(
             "/world/density",
             self._rr.Mesh3D(
@@ -637,7 +643,7 @@ class Recorder:
                 triangle_indices=tris.astype(np.uint32),
                 vertex_colors=colours,
             ),
-            static=True,
+            static=time is None,
         )
         if self._bounds is None:
             self.log_region(region.vertices)

@@ -49,6 +49,11 @@ def _exit_with_parent(parent: int) -> None:
     os._exit(0)
 
 
+def _set_density(density: Any) -> None:
+    global _COVERAGE
+    _COVERAGE = _COVERAGE.with_density(density)
+
+
 def _call(method: str, args: tuple, kw: dict) -> Any:
     out = getattr(_COVERAGE, method)(*args, **kw)
     if method == "evaluate":  # only the numbers travel back
@@ -118,6 +123,16 @@ class RemoteCoverage:
 
     def evaluate(self, P: Any) -> Any:
         return self._run("evaluate", P)
+
+    def with_density(self, density: Any) -> RemoteCoverage:
+        """The worker's problem under another density (``density = "learn"``); returns this same object.
+
+        Unlike :meth:`covphoto.Coverage.with_density` this changes the worker in place: the fleet has one
+        worker, and the calls after this one (one worker, in order) see the new density.
+        """
+        self._ex.submit(_set_density, density).result()
+        self.local = self.local.with_density(density)
+        return self
 
     def close(self) -> None:
         self._ex.shutdown(wait=True, cancel_futures=True)

@@ -7,7 +7,9 @@ A complete example lives in ``mission/examples/mission.toml``.  Sections:
 ``[origin]``       lat / lon / alt of the region frame's (0, 0) (optional)
 ``[region]``       ``vertices`` in local metres, or ``lonlat`` vertices, or a
                    ``geojson`` / ``kml`` polygon file (relative to the mission file)
-``[density]``      ``preset`` or ``floor`` + ``components``
+``[density]``      ``preset`` or ``floor`` + ``components``; or ``density = "learn"`` (phi learned in
+                   flight from a flat start, :mod:`mission.learning`), or ``learn = true`` in the
+                   table, whose preset or components are then the prior the learning starts from
 ``[coverage]``     ``radius`` directly, or ``fov_deg`` (with the mission altitude);
                    ``gain``, ``controller`` ("refined": paper controller then an H_h
                    refinement; "paper": the paper's controller only),
@@ -108,6 +110,11 @@ class MissionConfig:
     fov_deg: float | None = None
     allow_implausible: bool = False  # --allow-implausible: skip the plausible-range checks
     capture: str = "auto"  # see CAPTURE_MODES
+    #: ``density = "learn"``: phi is learned in flight, ``density`` is only where the estimate starts
+    learn: bool = False
+    #: the density the mission described before ``--density learn`` replaced it: the world that
+    #: ``fly --sim``'s cameras image by default (the fleet never sees it)
+    world_density: dict[str, Any] | None = None
     source: str = "<defaults>"
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -275,13 +282,22 @@ def parse_mission(doc: dict, base_dir: Path | None = None, source: str = "<missi
     except InputError as exc:
         raise InputError(f"region.{key}: {exc}") from None
 
+    learn = False
+    if doc.get("density") == "learn":
+        learn, doc = True, {**doc, "density": {"floor": 1.0, "components": []}}
     d = _table(doc, "density")
-    _check_unknown(d, {"preset", "floor", "components"}, "density")
+    _check_unknown(d, {"preset", "floor", "components", "learn"}, "density")
+    if "learn" in d:
+        if not isinstance(d["learn"], bool):
+            raise InputError("density.learn must be true or false")
+        learn = learn or d["learn"]
+        if learn and not ("preset" in d or "components" in d):
+            d = {**d, "floor": 1.0, "components": []}  # no prior: flat
     if "preset" in d and "components" in d:
         raise InputError("density needs density.preset or density.components, not both")
     if "components" in d:
         comps = d["components"]
-        if not isinstance(comps, list) or not comps:
+        if not isinstance(comps, list) or not (comps or learn):
             raise InputError("density.components must be a non-empty array of tables")
         for k, c in enumerate(comps):
             w = f"density.components[{k}]"
@@ -302,7 +318,7 @@ def parse_mission(doc: dict, base_dir: Path | None = None, source: str = "<missi
         if not isinstance(preset, str):
             raise InputError("density.preset must be a string")
         density = {"preset": preset}
-    _build_density(density, "density")
+    build_density(density, "density")
 
     cv = _table(doc, "coverage")
     _check_unknown(cv, {"radius", "fov_deg", "gain", "controller", "refine_softness", "refine_speed",
@@ -390,6 +406,7 @@ def parse_mission(doc: dict, base_dir: Path | None = None, source: str = "<missi
         fov_deg=fov,
         allow_implausible=bool(allow_implausible),
         capture=capture,
+        learn=learn,
         source=source,
         extra=extra,
     )
@@ -397,7 +414,8 @@ def parse_mission(doc: dict, base_dir: Path | None = None, source: str = "<missi
     return cfg
 
 
-def _build_density(density: dict[str, Any], name: str):  # -> GaussianMixture
+def build_density(density: dict[str, Any], name: str):  # -> GaussianMixture
+    """The :class:`covphoto.GaussianMixture` of a mission's density dict; errors name ``name``."""
     from covphoto import GaussianMixture
 
     try:
@@ -438,7 +456,7 @@ def build_coverage(cfg: MissionConfig):  # -> covphoto.Coverage
     """The :class:`covphoto.Coverage` of a mission."""
     from covphoto import Coverage, Region
 
-    return Coverage(Region(cfg.vertices), _build_density(cfg.density, "density"), radius=cfg.radius)
+    return Coverage(Region(cfg.vertices), build_density(cfg.density, "density"), radius=cfg.radius)
 
 
 def parse_density_arg(value: str) -> dict[str, Any]:

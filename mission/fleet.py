@@ -36,6 +36,7 @@ from mission.outcome import Outcome
 from mission.safety import SafetyLimits, fence_from_vertices, min_pairwise_distance
 from mission.supervisor import (AIRBORNE_M, HEARTBEAT_LOSS_S, Controller, Event, Observation, Pacer, Supervisor,
                                 Tuning, as_controller)
+from mission.supervisor import Phase as SupervisorPhase
 from mission.vehicle import CaptureRecord, Phase, Vehicle
 
 log = logging.getLogger("mission")
@@ -78,6 +79,8 @@ class FleetResult:
     max_stream_gap_s: float | None = None
     origin: dict[str, float] | None = None
     history: list[tuple[float, dict[str, list[float]]]] = field(default_factory=list, repr=False)
+    #: ``density = "learn"``: :meth:`mission.learning.InFlightLearning.report` at the end
+    learning: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -96,6 +99,8 @@ class FleetResult:
             "late_cycles": self.late_cycles,
             "max_stream_gap_s": self.max_stream_gap_s,
             "origin": self.origin,
+            **({} if self.learning is None else {"learned_density": self.learning["learned_density"],
+                                                  "samples": self.learning["samples"], "learning": self.learning}),
         }
 
 
@@ -120,6 +125,9 @@ class Fleet:
         Nominal velocities ``controller(P) -> U`` with stages (``advance``, ``restart``, ``stage``);
         default a :class:`~mission.controller.FleetController` of the config's kind; a plain
         ``f(P) -> U`` is flown as one stage (:func:`mission.supervisor.as_controller`).
+    learning_executor : concurrent.futures.Executor, optional
+        ``density = "learn"``: where SIFT and the refits run (default one worker process,
+        :func:`mission.learning.worker_executor`).
     """
 
     def __init__(
@@ -135,6 +143,7 @@ class Fleet:
         on_cycle: Callable[[dict[str, Any]], None] | None = None,
         offload: bool = True,
         recorder: recording.Recorder | None = None,
+        learning_executor: Any | None = None,
     ) -> None:
         self.config = config
         self.coverage = coverage
@@ -156,6 +165,17 @@ class Fleet:
         self.controller = as_controller(controller) if controller is not None else FleetController(
             compute, config.gain, config.max_speed, config.controller, config.refine_softness, config.refine_speed,
             config.refine_decay_s, config.rate_hz)
+        #: phi learned in flight (``density = "learn"``, and no controller given): the shell's learning loop
+        self.learning = None
+        if config.learn and controller is None:
+            from mission.learning import InFlightLearning, LearningController
+            from covphoto import learn
+
+            self.controller = LearningController(self.controller)
+            self.learning = InFlightLearning(
+                coverage.region, learn.LearnSettings(radius=config.radius), self.controller, config.max_speed,
+                prior=None if not coverage.density.components else coverage.density, executor=learning_executor,
+                on_density=lambda t, phi, _report: self.rec.log_density(phi, coverage.region, time=t - self._t0))
         self.on_cycle = on_cycle
         # The recorder only enqueues (covphoto.recording): logging never holds up this loop.
         self.rec = recorder if recorder is not None else recording.Recorder(None)
@@ -222,7 +242,8 @@ class Fleet:
         t0 = self._t0 = self.clock.now()
         cfg = self.config
         self.rec.log_region(cfg.vertices)
-        self.rec.log_density(self.coverage.density, self.coverage.region)
+        if self.learning is None:  # a learned phi is logged as it evolves, from its flat start on
+            self.rec.log_density(self.coverage.density, self.coverage.region)
         log.info("mission: %d vehicles, r = %.3f m, altitude %.2f m, %g Hz, d_min %.3f m (+%.3f margin)",
                  len(self.runners), cfg.radius, cfg.altitude, cfg.rate_hz, cfg.min_separation, cfg.margin)
         parallel(lambda r: r.connect(), self.runners)
@@ -301,6 +322,8 @@ class Fleet:
             self._record_states()  # the final states (landed, disarmed)
             if self._remote is not None:
                 self._remote.close()
+            if self.learning is not None:
+                self.learning.close()
 
         for r in self.runners:
             if r.name not in final:
@@ -317,6 +340,8 @@ class Fleet:
             costs = {"H_h": float(ev.H_h), "H_g": float(ev.H_g), "upper": float(ev.upper),
                      "grid_H_h": float(grid.H_h)}
         captures = [c for r in self.runners for c in r.vehicle.captures()]
+        if self.learning is not None:  # the final image set; the learning images are counted in `learning`
+            captures = [c for c in captures if (c.vehicle, c.index) not in self.learning.seen]
         self._record_result(captures, final, active_names, costs, cycles)
         gaps = [g for g in (self._stream_gap(r.vehicle) for r in self.runners) if g is not None]
         result = FleetResult(
@@ -336,6 +361,7 @@ class Fleet:
             max_stream_gap_s=max(gaps) if gaps else None,
             origin=None if origin is None else {"lat": origin.lat, "lon": origin.lon, "alt": origin.alt},
             history=history,
+            learning=None if self.learning is None else self.learning.report(),
         )
         log.info("mission: done in %.1f s (%s); H_h %s, min separation %.3f m, %d captures",
                  result.duration_s, reason, costs["H_h"], self.min_separation, len(captures))
@@ -409,6 +435,8 @@ class Fleet:
                 sup.set_held([r.name for r, h in zip(hold, ok) if h])
             for n in c.capture:
                 runners[n].vehicle.trigger_capture()
+            if self.learning is not None and sup.phase is SupervisorPhase.FLYING and not sup.done:
+                self._learn(now, runners)
             if c.positions:
                 cycles += 1
                 names = list(c.positions)
@@ -432,6 +460,13 @@ class Fleet:
             delay = pacer.delay(self.clock.now())
             if delay > 0:
                 self.clock.sleep(delay)
+
+    def _learn(self, now: float, runners: dict[str, Runner]) -> None:
+        """One cycle of the learning loop (mission.learning): images on the cadence, SIFT, refits, density."""
+        with_camera = [n for n in runners if self._cameras is None or n in self._cameras.capture_with]
+        capturing = [n for n in with_camera if runners[n].step == Step.FLYING and not self._is_busy(runners[n])]
+        for line in self.learning.cycle(now, {n: runners[n].vehicle for n in with_camera}, capturing):
+            self._event(Event(now, line, kind="learn"))
 
     def _record_result(self, captures: list[CaptureRecord], final: dict[str, list[float] | None],
                        active: list[str], costs: dict[str, float | None], cycles: int) -> None:

@@ -53,7 +53,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def add_mission_flags(parser: argparse.ArgumentParser, rate_help: str) -> None:
     """The flags that override a mission file, shared by ``fly`` and ``agent`` (see :func:`build_config`)."""
-    parser.add_argument("--density", help="density preset (phi1, phi2) or a density file (.toml or .json)")
+    parser.add_argument("--density", help="density preset (phi1, phi2), a density file (.toml or .json), or 'learn': "
+                                          "learn phi in flight from the SIFT features of images taken on the way")
     parser.add_argument("--region", help="xmin,ymin,xmax,ymax in metres, or a GeoJSON/KML polygon file")
     parser.add_argument("--radius", type=float, help="field-of-view radius r, metres")
     parser.add_argument("--altitude", type=float, help="flight altitude, metres above take-off")
@@ -123,8 +124,13 @@ def build_config(args: argparse.Namespace):
     else:
         cfg = sim_mission() if getattr(args, "sim", None) is not None else default_mission()
     over: dict[str, Any] = {"allow_implausible": True} if allow else {}
-    if args.density:
+    if args.density == "learn":
+        # the fleet starts flat; the density the mission named stays the world a simulated camera images
+        over.update(learn=True, density={"floor": 1.0, "components": []},
+                    world_density=cfg.world_density if cfg.learn else cfg.density)
+    elif args.density:
         over["density"] = parse_density_arg(args.density)
+        over["learn"] = False
     if args.region:
         verts, origin = parse_region_arg(args.region, cfg.origin, allow)
         from covphoto import Region
@@ -246,7 +252,8 @@ def run(args: argparse.Namespace, simulator: Callable[..., Any] | None = None) -
     out = result.to_dict()
     out["mission"] = {"source": cfg.source, "backend": cfg.backend, "n": len(cfg.vehicles), "radius": cfg.radius,
                       "altitude": cfg.altitude, "rate_hz": cfg.rate_hz, "min_separation": cfg.min_separation,
-                      "max_speed": cfg.max_speed, "gain": cfg.gain, "sim": args.sim}
+                      "max_speed": cfg.max_speed, "gain": cfg.gain, "sim": args.sim,
+                      "density": "learn" if cfg.learn else "known"}
     # every output of the run, named where an operator finds it: the recording and the image folders
     out["recording"] = str(rec.path) if getattr(rec, "path", None) else None
     out["image_folders"] = capture_folders(out["captures"])

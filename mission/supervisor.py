@@ -83,7 +83,11 @@ class Controller(Protocol):
     def __call__(self, P: np.ndarray) -> np.ndarray: ...
 
     def advance(self) -> bool:
-        """Move to the next stage after a stage converged; False if it was the last."""
+        """Move to the next stage after a stage converged; False if it was the last.
+
+        True without a next stage keeps the mission flying (:class:`mission.learning.LearningController`
+        while the estimate of phi still moves); an optional ``describe() -> str`` says what comes next.
+        """
         ...
 
     def restart(self) -> None:
@@ -548,8 +552,10 @@ class Supervisor:
         if not self._refs_still(now, active) or not self._arrived(now, active, neighbours):
             return
         if self.controller.advance():
-            c.events.append(Event(now, f"stage converged after {t:.1f} s: refining H_h (stage "
-                                       f"{self.controller.stage})", kind="stage"))
+            # a controller may say what comes next (mission.learning: holding until phi's estimate settles)
+            describe = getattr(self.controller, "describe", None)
+            then = describe() if callable(describe) else f"refining H_h (stage {self.controller.stage})"
+            c.events.append(Event(now, f"stage converged after {t:.1f} s: {then}", kind="stage"))
             self._ref_hist.clear()
             return
         self.converged_at = now

@@ -59,7 +59,15 @@ def _renderer(world: str, cfg: Any, size: int, seed: int) -> Any:
     from mission.config import build_coverage
     from sim.camera import PLACEHOLDER, camera_renderer
 
-    if world == MISSION_WORLD:
+    if world == MISSION_WORLD and cfg.learn:
+        # the fleet learns phi; the world is the density the mission named before --density learn
+        if cfg.world_density is None:
+            raise InputError("--world mission: this mission learns phi and names no world: "
+                             "--world phi1, phi2 or a density file")
+        from mission.config import build_density
+
+        phi = build_density(cfg.world_density, "--world")
+    elif world == MISSION_WORLD:
         phi = build_coverage(cfg).density
     elif world == PLACEHOLDER:
         phi = None

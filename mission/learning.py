@@ -1,0 +1,328 @@
+"""phi learned in flight, the shell's half (``density = "learn"``): images at a cadence, SIFT, refits.
+
+:mod:`covphoto.learn` is the learning maths as pure values (sample buffer, refit schedule, exploration
+rule, settle test).  This module is what the flight loop (:class:`mission.fleet.Fleet`) does with it,
+once per cycle, between two steps of the pure :class:`~mission.supervisor.Supervisor`:
+
+1. **capture** -- every vehicle under control with a camera is triggered every
+   :func:`covphoto.learn.cadence` seconds (r / v_max: successive footprints overlap at full speed),
+   through the vehicles' own capture path (the MAVLink camera protocol; the emulator's world camera);
+2. **features** -- each new image (a :class:`~mission.vehicle.CaptureRecord` with a local file and a
+   geotag) goes to a worker process that runs SIFT on it (:func:`covphoto.photogrammetry.feature_pixels`);
+   its keypoints, put on the ground through the pinhole, become per-sub-square counts at the geotag
+   (:func:`image_samples`), which the learner bins;
+3. **refit** -- when :func:`covphoto.learn.refit_due`, the least-squares fit runs in the same worker
+   (a fit of a few hundred cells takes a second of numpy that would otherwise hold the fleet
+   process's GIL while setpoints are due) and is merged back;
+4. **density** -- on a new fit, or when the samples' coverage of Q has grown by
+   :data:`COVERAGE_STEP`, the controller is handed :func:`covphoto.learn.control_density`
+   (:meth:`LearningController.set_density`).
+
+The worker runs one job at a time, in order; the loop never waits for it (it collects what is done).
+The supervisor sees only a :class:`LearningController`: its ``advance()`` does not let the mission end
+while the estimate still moves (:func:`covphoto.learn.settled`), so a mission that learns ends like any
+other: configuration converged *and* estimate settled, then the synchronised capture.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from collections.abc import Callable, Iterable, Mapping
+from concurrent.futures import Executor, Future
+from dataclasses import dataclass
+from typing import Any, Protocol
+from urllib.parse import unquote, urlparse
+
+import numpy as np
+
+from covphoto import learn
+from covphoto.density import GaussianMixture
+from covphoto.region import Region
+from mission.vehicle import CaptureRecord
+
+log = logging.getLogger("mission")
+
+#: The control density follows the samples' coverage of Q in steps of this fraction (and every refit).
+COVERAGE_STEP = 0.05
+#: Sub-squares per side of one image's footprint (:func:`covphoto.learn.footprint_samples`).
+SPLITS = 4
+
+Features = Callable[[str], tuple[np.ndarray, tuple[int, int]]]
+
+
+class Capturer(Protocol):
+    """What the learner needs of a vehicle: trigger one image, list the images reported."""
+
+    def trigger_capture(self) -> None: ...
+
+    def captures(self) -> list[CaptureRecord]: ...
+
+
+def yaw_of(quaternion: tuple[float, float, float, float] | None) -> float:
+    """Heading (rad, clockwise from north) of a camera attitude ``(w, x, y, z)`` (NED); 0 without one."""
+    if quaternion is None:
+        return 0.0
+    w, x, y, z = (float(q) for q in quaternion)
+    if not all(math.isfinite(q) for q in (w, x, y, z)) or w == x == y == z == 0.0:
+        return 0.0
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def image_samples(position: tuple[float, float], uv: np.ndarray, size: tuple[int, int], radius: float,
+                  yaw: float = 0.0, splits: int = SPLITS) -> tuple[np.ndarray, np.ndarray]:
+    """The density samples of one image: its keypoints counted per sub-square of its footprint.
+
+    The paper's camera: the image's inscribed circle is the FOV disc of radius ``radius``, so a pixel is
+    ``2 r / W`` metres on the ground whatever the altitude the mission flies (the focal length and the
+    altitude cancel).  Ground offsets come from :func:`covphoto.learn.pixels_to_ground`, the counts from
+    :func:`covphoto.learn.footprint_samples`.
+    """
+    w, h = size
+    if w <= 0 or h <= 0:
+        return np.zeros((0, 2)), np.zeros(0)
+    focal = 0.5 * w  # at altitude 1: the image's half width is r at altitude r, so scale by r below
+    offsets = learn.pixels_to_ground(uv, focal, (0.5 * w, 0.5 * h), radius, yaw)
+    return learn.footprint_samples(position, offsets, radius, splits)
+
+
+def local_path(url: str) -> str | None:
+    """The local file of a ``file://`` capture URL (None for any other)."""
+    u = urlparse(url or "")
+    return unquote(u.path) if u.scheme == "file" and u.path else None
+
+
+class InlineExecutor(Executor):
+    """Runs each job at once in the caller (tests on virtual time, and runs that want no worker)."""
+
+    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future:  # type: ignore[override]
+        f: Future = Future()
+        try:
+            f.set_result(fn(*args, **kwargs))
+        except Exception as exc:  # the loop sees it as that job's failure
+            f.set_exception(exc)
+        return f
+
+
+def worker_executor() -> Executor:
+    """One spawned worker process for SIFT and the refits (see the module docstring)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from mission.compute import _terminal_signals_ignored
+
+    with _terminal_signals_ignored():  # a terminal's Ctrl-C is the fleet's to handle (mission.compute)
+        return ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
+                                   initargs=(os.getpid(),))
+
+
+def _worker_init(parent: int) -> None:
+    import signal
+    import threading
+
+    from mission.compute import _exit_with_parent
+
+    for sig in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None)):
+        if sig is not None:
+            signal.signal(sig, signal.SIG_IGN)
+    threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True).start()
+
+
+def _sift(path: str) -> tuple[np.ndarray, tuple[int, int]]:
+    from covphoto.photogrammetry import feature_pixels
+
+    return feature_pixels(path)
+
+
+class LearningController:
+    """A :class:`~mission.supervisor.Controller` whose density the shell replaces as phi is learned.
+
+    Wraps a :class:`mission.controller.FleetController`; :meth:`set_density` hands it the new
+    density (its coverage problem is rebuilt, :meth:`covphoto.Coverage.with_density`) and, after a
+    refit, restarts its stages: the refinement's gain was set for the old landscape.  :meth:`advance`
+    refuses to end the mission while :attr:`settled` is False: after its last stage the fleet holds
+    where it is (and keeps taking images) until the estimate settles or a refit moves it on.
+    """
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        #: set by the shell from :func:`covphoto.learn.settled`
+        self.settled = False
+        self.waiting = False
+
+    @property
+    def stage(self) -> int:
+        return self.inner.stage
+
+    def __call__(self, P: np.ndarray) -> np.ndarray:
+        return self.inner(P)
+
+    def set_density(self, density: GaussianMixture, restart: bool) -> None:
+        """Fly on ``density`` from the next step on; ``restart``: back to the first stage (a new fit)."""
+        self.inner.coverage = self.inner.coverage.with_density(density)
+        if restart:
+            self.inner.restart()
+            self.waiting = False
+
+    def advance(self) -> bool:
+        if self.inner.advance():
+            return True
+        if self.settled:
+            return False
+        self.waiting = True
+        return True
+
+    def restart(self) -> None:
+        self.inner.restart()
+        self.waiting = False
+
+    def describe(self) -> str:
+        """What the fleet does after a converged stage (the supervisor's event text)."""
+        if self.waiting:
+            return "holding until the estimate of phi settles (images keep coming)"
+        return f"refining H_h (stage {self.stage})"
+
+
+@dataclass
+class _Pending:
+    record: CaptureRecord
+    future: Future
+
+
+class InFlightLearning:
+    """The learning loop of one flight (see the module docstring): call :meth:`cycle` once per control cycle.
+
+    Parameters
+    ----------
+    region : covphoto.Region
+    settings : covphoto.learn.LearnSettings
+    controller : LearningController
+    max_speed : float
+        The fleet's speed limit (the cadence is r / v_max).
+    prior : covphoto.GaussianMixture, optional
+        Where the estimate starts (default flat).
+    executor : concurrent.futures.Executor, optional
+        Where SIFT and the refits run (default :func:`worker_executor`; tests pass an
+        :class:`InlineExecutor`).
+    features : callable, optional
+        ``features(path) -> (uv, (width, height))``: SIFT of one image file (default
+        :func:`covphoto.photogrammetry.feature_pixels`, in the worker).
+    on_density : callable, optional
+        ``on_density(t, density, report)`` after every density handed to the controller (the
+        recording: the estimate over the map).
+    """
+
+    def __init__(self, region: Region, settings: learn.LearnSettings, controller: LearningController,
+                 max_speed: float, prior: GaussianMixture | None = None, executor: Executor | None = None,
+                 features: Features | None = None,
+                 on_density: Callable[[float, GaussianMixture, dict[str, Any]], None] | None = None) -> None:
+        self.settings = settings
+        self.controller = controller
+        self.state = learn.start(region, settings, prior)
+        self.period = learn.cadence(settings.radius, max_speed)
+        self.executor = executor if executor is not None else worker_executor()
+        self.features = features or _sift
+        self.on_density = on_density
+        self._next_shot: dict[str, float] = {}
+        self.seen: set[tuple[str, int]] = set()
+        self._pending: list[_Pending] = []
+        self._refit: Future | None = None
+        self._coverage_at_density = 0.0
+        self.triggered: dict[str, int] = {}
+        self.failed = 0
+        self.learning_images: set[tuple[str, int]] = set()
+        controller.set_density(learn.control_density(self.state), restart=False)
+
+    # -- one cycle ------------------------------------------------------------------------
+
+    def cycle(self, now: float, vehicles: Mapping[str, Capturer], capturing: Iterable[str]) -> list[str]:
+        """One learning step at time ``now``; returns log lines worth an event.
+
+        ``vehicles`` are every vehicle whose images count (all with a camera), ``capturing`` those to
+        trigger on the cadence now (under control, flying the coverage law: not once the fleet holds).
+        """
+        lines: list[str] = []
+        for n in capturing:
+            due = self._next_shot.get(n)
+            if due is None:
+                # the vehicles' shots are spread over one period, not all at once
+                k = len(self._next_shot)
+                due = self._next_shot[n] = now + self.period * ((k * 0.618) % 1.0)
+            if now >= due:
+                vehicles[n].trigger_capture()
+                self.triggered[n] = self.triggered.get(n, 0) + 1
+                self._next_shot[n] = max(due + self.period, now)
+        for n, v in vehicles.items():
+            for rec in v.captures():
+                key = (rec.vehicle or n, rec.index)
+                if key in self.seen:
+                    continue
+                self.seen.add(key)
+                path = local_path(rec.file_url)
+                if not rec.ok or rec.position is None or path is None:
+                    continue
+                self.learning_images.add(key)
+                self._pending.append(_Pending(rec, self.executor.submit(self.features, path)))
+        before = self.state
+        still: list[_Pending] = []
+        for p in self._pending:
+            if not p.future.done():
+                still.append(p)
+                continue
+            try:
+                uv, size = p.future.result()
+            except Exception as exc:  # one unreadable image is not the flight's end
+                self.failed += 1
+                log.warning("mission: no features from %s image %d: %s", p.record.vehicle, p.record.index, exc)
+                continue
+            pts, vals = image_samples(p.record.position, np.asarray(uv, float), size, self.settings.radius,
+                                      yaw_of(p.record.quaternion))
+            if len(pts):
+                self.state = learn.observe(self.state, pts, vals)
+        self._pending = still
+        refitted = False
+        if self._refit is not None and self._refit.done():
+            try:
+                self.state = learn.merge_fit(self.state, self._refit.result())
+                refitted = True
+            except Exception as exc:
+                log.warning("mission: refit of phi failed: %s", exc)
+            self._refit = None
+        if self._refit is None and learn.refit_due(self.state):
+            self._refit = self.executor.submit(learn.refit, self.state)
+            if self._refit.done():  # an inline executor: take it in this same cycle
+                return lines + self.cycle(now, vehicles, ())
+        if self.state is before and not refitted:
+            return lines  # nothing new: the density and the settle test stand
+        cov = learn.coverage(self.state)
+        if refitted or cov >= self._coverage_at_density + COVERAGE_STEP or (cov >= 1.0 > self._coverage_at_density):
+            self._coverage_at_density = cov
+            density = learn.control_density(self.state)
+            self.controller.set_density(density, restart=refitted)
+            if refitted:
+                e = self.state.estimate
+                change = self.state.changes[-1]
+                lines.append(f"phi refit {self.state.fits}: {e.components} peak(s) from {len(self.state.samples)} "
+                             f"cells of {self.state.samples.images} images, coverage of Q {100 * cov:.0f} %, "
+                             + ("first fit" if math.isinf(change) else f"changed {100 * change:.1f} %"))
+            if self.on_density is not None:
+                self.on_density(now, density, self.report())
+        settled = learn.settled(self.state)
+        if settled and not self.controller.settled:
+            lines.append(f"phi settled after {self.state.fits} refits ({self.state.samples.images} images)")
+        self.controller.settled = settled
+        return lines
+
+    # -- results ----------------------------------------------------------------------------
+
+    def report(self) -> dict[str, Any]:
+        """What ``--json`` carries: :func:`covphoto.learn.to_dict`, the cadence and the images triggered."""
+        out = learn.to_dict(self.state)
+        out.update(cadence_s=self.period, triggered=sum(self.triggered.values()), failed_images=self.failed,
+                   pending_images=len(self._pending))
+        return out
+
+    def close(self) -> None:
+        """Stop the worker (jobs not started are dropped)."""
+        self.executor.shutdown(wait=False, cancel_futures=True)
