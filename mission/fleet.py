@@ -334,8 +334,11 @@ class Fleet:
         if len(active_names) >= 2:
             from covphoto import grid_configuration
 
-            ev = self.coverage.evaluate(np.array([final[n] for n in active_names]))
-            grid = self.coverage.evaluate(grid_configuration(self.coverage.region, len(active_names)))
+            # phi learned in flight: the costs under the final estimate (the only phi the fleet knows)
+            cov = self.coverage if self.learning is None else self.coverage.with_density(
+                self.learning.state.estimate)
+            ev = cov.evaluate(np.array([final[n] for n in active_names]))
+            grid = cov.evaluate(grid_configuration(self.coverage.region, len(active_names)))
             # the uniform grid of as many agents is the baseline the configuration should beat
             costs = {"H_h": float(ev.H_h), "H_g": float(ev.H_g), "upper": float(ev.upper),
                      "grid_H_h": float(grid.H_h)}
@@ -435,8 +438,9 @@ class Fleet:
                 sup.set_held([r.name for r, h in zip(hold, ok) if h])
             for n in c.capture:
                 runners[n].vehicle.trigger_capture()
-            if self.learning is not None and sup.phase is SupervisorPhase.FLYING and not sup.done:
-                self._learn(now, runners)
+            if self.learning is not None and sup.phase in (SupervisorPhase.FLYING, SupervisorPhase.SETTLING):
+                # holding: no more triggers, but the images still on their way are learning images, not final ones
+                self._learn(now, runners, capture=sup.phase is SupervisorPhase.FLYING)
             if c.positions:
                 cycles += 1
                 names = list(c.positions)
@@ -461,10 +465,11 @@ class Fleet:
             if delay > 0:
                 self.clock.sleep(delay)
 
-    def _learn(self, now: float, runners: dict[str, Runner]) -> None:
+    def _learn(self, now: float, runners: dict[str, Runner], capture: bool) -> None:
         """One cycle of the learning loop (mission.learning): images on the cadence, SIFT, refits, density."""
         with_camera = [n for n in runners if self._cameras is None or n in self._cameras.capture_with]
-        capturing = [n for n in with_camera if runners[n].step == Step.FLYING and not self._is_busy(runners[n])]
+        capturing = [n for n in with_camera if capture and runners[n].step == Step.FLYING
+                     and not self._is_busy(runners[n])]
         for line in self.learning.cycle(now, {n: runners[n].vehicle for n in with_camera}, capturing):
             self._event(Event(now, line, kind="learn"))
 

@@ -250,6 +250,9 @@ def run(args: argparse.Namespace, simulator: Callable[..., Any] | None = None) -
         with stop_on_signals(stop):
             result = fleet.run()
     out = result.to_dict()
+    if fleet.learning is not None:
+        # the image folder holds the final set, as without learning (what `covphoto reconstruct` is given)
+        out["learning"]["image_folders"] = set_aside(fleet.learning.files)
     out["mission"] = {"source": cfg.source, "backend": cfg.backend, "n": len(cfg.vehicles), "radius": cfg.radius,
                       "altitude": cfg.altitude, "rate_hz": cfg.rate_hz, "min_separation": cfg.min_separation,
                       "max_speed": cfg.max_speed, "gain": cfg.gain, "sim": args.sim,
@@ -265,6 +268,33 @@ def run(args: argparse.Namespace, simulator: Callable[..., Any] | None = None) -
     from mission.outcome import Outcome, exit_status
 
     return exit_status(Outcome.ABORTED if stop.is_set() else result.outcome, landed)
+
+
+#: Subfolder that the images taken for learning phi go to, beside the final set.
+LEARNING_FOLDER = "learning"
+
+
+def set_aside(files: list[str]) -> list[str]:
+    """Move the local image files taken for learning phi into a :data:`LEARNING_FOLDER` subfolder of theirs.
+
+    Returns the subfolders, in first-image order.  A file that is gone or cannot be moved stays where it is.
+    """
+    from pathlib import Path
+
+    folders: dict[str, None] = {}
+    for f in files:
+        p = Path(f)
+        if not p.is_file():
+            continue
+        dest = p.parent / LEARNING_FOLDER
+        try:
+            dest.mkdir(exist_ok=True)
+            p.replace(dest / p.name)
+        except OSError as exc:
+            log.warning("mission: could not set aside learning image %s: %s", p, exc)
+            continue
+        folders[str(dest)] = None
+    return list(folders)
 
 
 def capture_folders(captures: list[dict[str, Any]]) -> list[str]:
@@ -327,6 +357,14 @@ def _print_summary(out: dict[str, Any]) -> None:
     ms = out["min_separation"]
     print(f"  smallest pairwise distance in flight: {ms:.3f} m" if ms is not None else "  no pairwise distance seen")
     print(f"  captures: {len(out['captures'])}")
+    lr = out.get("learning")
+    if lr:
+        peaks = ", ".join(f"({c['mean'][0]:.2f}, {c['mean'][1]:.2f}) sigma {c['sigma']:.2f}"
+                          for c in lr["learned_density"]["components"]) or "none"
+        print(f"  phi learned from {lr['images']} images ({lr['samples']} samples, {lr['fits']} refits, "
+              f"{'settled' if lr['settled'] else 'not settled'}): peaks {peaks}; costs above are under it")
+        for folder in lr.get("image_folders") or []:
+            print(f"  learning images: {folder}")
     for name, v in out["vehicles"].items():
         pos = v["position"]
         p = "-" if pos is None else f"({pos[0]:.3f}, {pos[1]:.3f})"

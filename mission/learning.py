@@ -231,7 +231,10 @@ class InFlightLearning:
         self._coverage_at_density = 0.0
         self.triggered: dict[str, int] = {}
         self.failed = 0
-        self.learning_images: set[tuple[str, int]] = set()
+        #: images whose features are in the samples
+        self.images = 0
+        #: local files of the images taken for learning (set aside after the flight: not the final set)
+        self.files: list[str] = []
         controller.set_density(learn.control_density(self.state), restart=False)
 
     # -- one cycle ------------------------------------------------------------------------
@@ -262,7 +265,7 @@ class InFlightLearning:
                 path = local_path(rec.file_url)
                 if not rec.ok or rec.position is None or path is None:
                     continue
-                self.learning_images.add(key)
+                self.files.append(path)
                 self._pending.append(_Pending(rec, self.executor.submit(self.features, path)))
         before = self.state
         still: list[_Pending] = []
@@ -280,6 +283,7 @@ class InFlightLearning:
                                       yaw_of(p.record.quaternion))
             if len(pts):
                 self.state = learn.observe(self.state, pts, vals)
+                self.images += 1
         self._pending = still
         refitted = False
         if self._refit is not None and self._refit.done():
@@ -304,13 +308,13 @@ class InFlightLearning:
                 e = self.state.estimate
                 change = self.state.changes[-1]
                 lines.append(f"phi refit {self.state.fits}: {e.components} peak(s) from {len(self.state.samples)} "
-                             f"cells of {self.state.samples.images} images, coverage of Q {100 * cov:.0f} %, "
+                             f"cells of {self.images} images, coverage of Q {100 * cov:.0f} %, "
                              + ("first fit" if math.isinf(change) else f"changed {100 * change:.1f} %"))
             if self.on_density is not None:
                 self.on_density(now, density, self.report())
         settled = learn.settled(self.state)
         if settled and not self.controller.settled:
-            lines.append(f"phi settled after {self.state.fits} refits ({self.state.samples.images} images)")
+            lines.append(f"phi settled after {self.state.fits} refits ({self.images} images)")
         self.controller.settled = settled
         return lines
 
@@ -318,9 +322,9 @@ class InFlightLearning:
 
     def report(self) -> dict[str, Any]:
         """What ``--json`` carries: :func:`covphoto.learn.to_dict`, the cadence and the images triggered."""
-        out = learn.to_dict(self.state)
-        out.update(cadence_s=self.period, triggered=sum(self.triggered.values()), failed_images=self.failed,
-                   pending_images=len(self._pending))
+        out = learn.to_dict(self.state)  # its "samples": sample points (SPLITS^2 per image)
+        out.update(images=self.images, cadence_s=self.period, triggered=sum(self.triggered.values()),
+                   failed_images=self.failed, pending_images=len(self._pending))
         return out
 
     def close(self) -> None:
