@@ -235,7 +235,8 @@ class InFlightLearning:
         self.images = 0
         #: local files of the images taken for learning (set aside after the flight: not the final set)
         self.files: list[str] = []
-        controller.set_density(learn.control_density(self.state), restart=False)
+        self._start_density: GaussianMixture | None = learn.control_density(self.state)
+        controller.set_density(self._start_density, restart=False)
 
     # -- one cycle ------------------------------------------------------------------------
 
@@ -246,6 +247,10 @@ class InFlightLearning:
         trigger on the cadence now (under control, flying the coverage law: not once the fleet holds).
         """
         lines: list[str] = []
+        if self._start_density is not None:  # the start (flat, or the prior) is the first version of the estimate
+            if self.on_density is not None:
+                self.on_density(now, self._start_density, self.report())
+            self._start_density = None
         for n in capturing:
             due = self._next_shot.get(n)
             if due is None:

@@ -219,3 +219,20 @@ def test_pixels_to_ground_inverts_the_pinhole(yaw, alt):
         if u == int(u) + 0.5 and v == int(v) + 0.5:
             assert e == pytest.approx(de[i, j] * alt, abs=1e-5) and n == pytest.approx(dn[i, j] * alt, abs=1e-5)
     assert np.allclose(learn.pixels_to_ground([[32.0, 24.0]], cam.focal, cam.principal_point, alt, yaw), 0.0)
+
+
+def test_a_refit_run_elsewhere_merges_back_without_losing_newer_samples():
+    """The flight loop pickles the learner to its worker, refits there, and merges the fit back."""
+    import pickle
+
+    phi = GaussianMixture.preset("phi1")
+    s = learn.start(SQUARE, learn.LearnSettings(radius=R))
+    g = grid_configuration(SQUARE, 25)
+    s = learn.observe(s, g, 100 * phi(g))
+    away = pickle.loads(pickle.dumps(s))  # what the worker gets
+    assert away.samples.arrays()[1].tolist() == s.samples.arrays()[1].tolist()
+    fitted = learn.refit(away)
+    later = learn.observe(s, [[0.05, 1.45]], [3.0])  # an image that arrived meanwhile
+    merged = learn.merge_fit(later, fitted)
+    assert merged.fits == 1 and merged.estimate is fitted.estimate
+    assert len(merged.samples) == len(later.samples) > merged.cells_at_fit == len(s.samples)
