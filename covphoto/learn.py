@@ -33,8 +33,9 @@ Why it converges
 * **The settle test** (:func:`settled`) needs the samples to cover ``coverage_goal`` of Q and the last
   ``settle_fits`` refits each to move the estimate by less than ``settle_tol`` (RMS change over Q relative to
   the estimate's RMS).  A fleet that has gathered photographs the same cells again and no refit comes: once
-  ``stall_images`` images in a row add no cell, the last refit's change alone decides.  The mission then ends
-  as any mission: configuration converged, then the capture.
+  ``stall_images`` images in a row add no cell, one more refit takes in any cell sampled since the last one,
+  and then that refit's change alone decides (or nothing is left that could move the estimate).  The
+  mission then ends as any mission: configuration converged, then the capture (:mod:`mission.learning`).
 """
 
 from __future__ import annotations

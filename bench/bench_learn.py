@@ -1,0 +1,182 @@
+"""phi learned in flight against phi known, on the emulator with the world camera: the table of the README.
+
+For each scenario (phi1 with n = 9, phi2 with n = 16, both at the PX4-sized scale of ``covphoto fly --sim``:
+the paper's 1.5 m square, phi and r scaled to an 8 m square, vehicles 1 m + 0.8 m apart, 1 m/s) the real
+CLI flies, in a subprocess, from the same seeded starts over the same synthetic world (800 px camera):
+
+- ``known``: ``covphoto fly M --sim N`` with the mission's phi (what the paper flies after its survey);
+- ``learned``: ``covphoto fly M --sim N --density learn``: the fleet starts from a flat phi and learns it from
+  the SIFT features of images taken on the way (no survey flight); the world is the same phi;
+
+and the uniform grid of N is imaged by the same camera.  Columns:
+
+- ``peak err``: for each of the world's peaks, the distance to the nearest learned peak (m), the largest;
+  ``k``: learned peaks / the world's;
+- ``H_h``: of the final configuration *under the world's phi* (lower is better), for learned, known, grid;
+  ``vs known``: learned / known - 1;
+- ``converge s``: seconds of the coverage phase until convergence (``flight_s``);
+- ``images``: images taken for learning; ``points``: 3D points that ``covphoto reconstruct`` gets from the
+  final image set (one image per vehicle), learned / known / grid;
+- ``min sep``: the smallest pairwise distance in flight (m; the separation is 1 m).
+
+Run::
+
+    python bench/bench_learn.py                     # both scenarios, one run each (about 15 min on 2 cores)
+    python bench/bench_learn.py --scenario phi1:9 --runs 2
+
+Numbers depend on the machine and its load (SIFT and the renders share the cores with the emulator); nothing
+is asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from urllib.parse import unquote, urlparse
+
+import numpy as np
+
+from covphoto import Coverage, GaussianMixture, Region, grid_configuration
+from mission.fly import SIM_SIDE_M
+
+SCALE = SIM_SIDE_M / 1.5
+
+
+def mission_toml(preset: str, path: Path) -> Path:
+    """The paper's scenario at the PX4-sized scale of ``fly --sim`` (mission.fly.sim_mission), as a file."""
+    phi = GaussianMixture.preset(preset)
+    comps = ", ".join(f"{{ amplitude = {a}, mean = [{m[0] * SCALE}, {m[1] * SCALE}], sigma = {s * SCALE} }}"
+                      for a, m, s in zip(phi.amplitudes, phi.means, phi.sigmas))
+    path.write_text(f"""[region]
+vertices = [[0, 0], [{SIM_SIDE_M}, 0], [{SIM_SIDE_M}, {SIM_SIDE_M}], [0, {SIM_SIDE_M}]]
+
+[density]
+floor = {phi.floor}
+components = [{comps}]
+
+[coverage]
+radius = {0.5 * SCALE}
+gain = 2.0
+
+[safety]
+min_separation = 1.0
+margin = 0.8
+max_speed = 1.0
+
+[convergence]
+timeout_s = 400
+""")
+    return path
+
+
+def fly(mission: Path, n: int, images: Path, learn: bool, log: Path) -> dict:
+    cmd = [sys.executable, "-m", "covphoto.cli", "fly", str(mission), "--sim", str(n), "--json", "--no-rrd",
+           "--image-dir", str(images)] + (["--density", "learn"] if learn else [])
+    with open(log, "w") as err:
+        p = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=err, text=True, timeout=1200)
+    return json.loads(p.stdout)
+
+
+def final_set(out: dict, dest: Path) -> Path:
+    """The final image set (one per vehicle) alone in ``dest``."""
+    dest.mkdir(parents=True, exist_ok=True)
+    for c in out["captures"]:
+        u = urlparse(c["file_url"])
+        if c["ok"] and u.scheme == "file":
+            shutil.copy(unquote(u.path), dest)
+    return dest
+
+
+def reconstruct(folder: Path, work: Path) -> int:
+    p = subprocess.run([sys.executable, "-m", "covphoto.cli", "reconstruct", str(folder), "--work-dir", str(work),
+                        "--json", "--no-rrd"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                       timeout=1200)
+    try:
+        return int(json.loads(p.stdout)["points"])
+    except (ValueError, KeyError):
+        return 0
+
+
+def grid_images(mission: Path, n: int, dest: Path) -> Path:
+    """The uniform grid of n imaged by the flown camera over the same world (fly --sim's default world)."""
+    from covphoto.commands.fly import _renderer
+    from mission.config import load_mission
+    from sim.camera import capture_set
+
+    cfg = load_mission(mission)
+    render = _renderer("mission", cfg, 800, 0)
+    capture_set(render, grid_configuration(Region(cfg.vertices), n), str(dest), altitude=cfg.altitude)
+    return dest
+
+
+def run_scenario(preset: str, n: int, work: Path) -> dict:
+    mission = mission_toml(preset, work / f"{preset}.toml")
+    truth = GaussianMixture.preset(preset)
+    truth = GaussianMixture(truth.amplitudes, truth.means * SCALE, truth.sigmas * SCALE, truth.floor)
+    region = Region([[0, 0], [SIM_SIDE_M, 0], [SIM_SIDE_M, SIM_SIDE_M], [0, SIM_SIDE_M]])
+    cov = Coverage(region, truth, radius=0.5 * SCALE)
+    row: dict = {"scenario": f"{preset} n = {n}"}
+    outs = {}
+    for name, learn in (("learned", True), ("known", False)):
+        print(f"  {preset} n={n}: flying {name} ...", file=sys.stderr, flush=True)
+        outs[name] = out = fly(mission, n, work / f"{name}-images", learn, work / f"{name}.log")
+        row[f"{name} outcome"] = out["outcome"]
+        row[f"{name} H_h"] = cov.evaluate(np.array(out["final"])).H_h if out["final"] else float("nan")
+        row[f"{name} s"] = out["flight_s"] if out["outcome"] == "converged" else float("nan")
+        row[f"{name} min sep"] = out["min_separation"]
+        print(f"  reconstructing {name} ...", file=sys.stderr, flush=True)
+        row[f"{name} points"] = reconstruct(final_set(out, work / f"{name}-final"), work / f"{name}-sfm")
+    row["grid H_h"] = cov.evaluate(grid_configuration(region, n)).H_h
+    row["grid points"] = reconstruct(grid_images(mission, n, work / "grid-images"), work / "grid-sfm")
+    lr = outs["learned"].get("learning") or {}
+    est = GaussianMixture.from_dict(lr["learned_density"]) if lr else None
+    row["k"] = f"{est.components if est else 0} / {truth.components}"
+    row["peak err"] = (max(float(np.min(np.linalg.norm(est.means - mu, axis=1))) for mu in truth.means)
+                       if est is not None and est.components else float("nan"))
+    row["images"] = lr.get("images", 0)
+    row["settled"] = lr.get("settled", False)
+    return row
+
+
+def table(rows: list[dict]) -> str:
+    head = ("| scenario | peak err m | k | H_h learned | H_h known | H_h grid | vs known | converge s learned / known "
+            "| images | points learned / known / grid | min sep learned / known |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in rows:
+        vs = r["learned H_h"] / r["known H_h"] - 1
+        lines.append(
+            f"| {r['scenario']} | {r['peak err']:.2f} | {r['k']} | {r['learned H_h']:.1f} | {r['known H_h']:.1f} | "
+            f"{r['grid H_h']:.1f} | {100 * vs:+.1f} % | {r['learned s']:.0f} / {r['known s']:.0f} | {r['images']} | "
+            f"{r['learned points']} / {r['known points']} / {r['grid points']} | "
+            f"{r['learned min sep']:.2f} / {r['known min sep']:.2f} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scenario", action="append", metavar="PRESET:N",
+                    help="phi1:9 and phi2:16 by default (repeatable)")
+    ap.add_argument("--runs", type=int, default=1)
+    ap.add_argument("--keep", metavar="DIR", help="keep the flights' images, logs and models in DIR")
+    args = ap.parse_args(argv)
+    scenarios = [(s.split(":")[0], int(s.split(":")[1])) for s in (args.scenario or ["phi1:9", "phi2:16"])]
+    os.environ.setdefault("COVPHOTO_RUNS_DIR", tempfile.mkdtemp(prefix="bench-learn-runs-"))
+    rows = []
+    for preset, n in scenarios:
+        for k in range(args.runs):
+            work = Path(args.keep) / f"{preset}-{n}-{k}" if args.keep else Path(tempfile.mkdtemp(prefix="bench-learn-"))
+            work.mkdir(parents=True, exist_ok=True)
+            rows.append(run_scenario(preset, n, work))
+            print(table(rows[-1:]), file=sys.stderr, flush=True)
+    print(table(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
