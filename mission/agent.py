@@ -369,6 +369,10 @@ def run(args: argparse.Namespace) -> int:
     url = args.connect
     args.connect = None
     cfg = build_config(args)
+    if cfg.learn:
+        # each agent would learn from its own images, and the agents agree on stages and captures, not densities
+        raise InputError("covphoto agent: phi learned in flight (density learn) is built for `covphoto fly` only; "
+                         "give the agents a density (a preset or a file)")
     if args.origin:
         try:
             lat, lon, alt = (float(x) for x in args.origin.split(","))

@@ -254,3 +254,50 @@ def test_set_aside_moves_learning_images_into_a_subfolder(tmp_path):
     assert set_aside([str(f) for f in files] + [str(tmp_path / "gone.png")]) == [str(tmp_path / LEARNING_FOLDER)]
     assert sorted(p.name for p in tmp_path.glob("*.png")) == ["final.png"]
     assert len(list((tmp_path / LEARNING_FOLDER).glob("*.png"))) == 3
+
+
+def test_mission_file_and_flag_say_learn(tmp_path):
+    import argparse
+
+    from covphoto.errors import InputError
+    from mission.config import load_mission
+    from mission.fly import build_config, configure
+
+    p = tmp_path / "learn.toml"
+    p.write_text('density = "learn"\n\n[region]\nvertices = [[0, 0], [6, 0], [6, 6], [0, 6]]\n\n'
+                 '[coverage]\nradius = 2.0\n')
+    cfg = load_mission(p)
+    assert cfg.learn and GaussianMixture.from_dict(cfg.density).components == 0  # a flat start
+    p.write_text('[region]\nvertices = [[0, 0], [6, 0], [6, 6], [0, 6]]\n\n[density]\nlearn = true\n'
+                 'preset = "phi2"\n\n[coverage]\nradius = 2.0\n')
+    cfg = load_mission(p)
+    assert cfg.learn and cfg.density == {"preset": "phi2"}  # the prior the learning starts from
+    p.write_text('[region]\nvertices = [[0, 0], [6, 0], [6, 6], [0, 6]]\n\n[density]\nlearn = "yes"\n')
+    with pytest.raises(InputError, match="density.learn"):
+        load_mission(p)
+
+    parser = argparse.ArgumentParser()
+    configure(parser)
+    args = parser.parse_args(["--sim", "4", "--density", "learn"])
+    cfg = build_config(args)  # the embedded --sim mission: its phi stays the simulated world, the fleet starts flat
+    assert cfg.learn and cfg.world_density["components"][0]["mean"][0] > 4.0
+    assert GaussianMixture.from_dict(cfg.density).components == 0
+    assert not build_config(parser.parse_args(["--sim", "4", "--density", "phi2"])).learn
+
+
+def test_a_learning_mission_without_a_world_names_the_flag_and_agent_refuses():
+    import argparse
+
+    from covphoto.commands.fly import _renderer
+    from covphoto.errors import InputError
+    from mission import agent
+    from mission.config import default_mission
+
+    cfg = default_mission().with_overrides(learn=True, density={"floor": 1.0, "components": []})
+    with pytest.raises(InputError, match="--world phi1"):
+        _renderer("mission", cfg, 64, 0)
+    parser = argparse.ArgumentParser()
+    agent.configure(parser)
+    args = parser.parse_args(["--connect", "udpin://127.0.0.1:9", "--system-id", "1", "--density", "learn"])
+    with pytest.raises(InputError, match="covphoto fly"):
+        agent.run(args)
