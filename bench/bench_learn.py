@@ -1,7 +1,8 @@
 """phi learned in flight against phi known, on the emulator with the world camera: the table of the README.
 
-For each scenario (phi1 with n = 9, phi2 with n = 16, both at the PX4-sized scale of ``covphoto fly --sim``:
-the paper's 1.5 m square, phi and r scaled to an 8 m square, vehicles 1 m + 0.8 m apart, 1 m/s) the real
+For each scenario (phi1 with n = 9, phi2 with n = 16, at the PX4-sized scale of ``covphoto fly --sim``: the
+paper's 1.5 m square, phi, r and the altitude scaled to an 8 m square, 12 m for 16 vehicles; vehicles 1 m +
+0.8 m apart, 1 m/s) the real
 CLI flies, in a subprocess, from the same seeded starts over the same synthetic world (800 px camera):
 
 - ``known``: ``covphoto fly M --sim N`` with the mission's phi (what the paper flies after its survey);
@@ -45,23 +46,29 @@ import numpy as np
 from covphoto import Coverage, GaussianMixture, Region, grid_configuration
 from mission.fly import SIM_SIDE_M
 
-SCALE = SIM_SIDE_M / 1.5
+#: Side of the square per number of vehicles (m): ``fly --sim``'s 8 m, and 12 m for 16 vehicles, which do not
+#: fit 1.8 m apart on 8 m (and could not gather: phi2's peaks are 0.9 m wide there).
+SIDES = {9: SIM_SIDE_M, 16: 12.0}
 
 
-def mission_toml(preset: str, path: Path) -> Path:
-    """The paper's scenario at the PX4-sized scale of ``fly --sim`` (mission.fly.sim_mission), as a file."""
+def mission_toml(preset: str, side: float, path: Path) -> Path:
+    """The paper's scenario scaled from its 1.5 m square to ``side`` (as mission.fly.sim_mission), as a file."""
     phi = GaussianMixture.preset(preset)
-    comps = ", ".join(f"{{ amplitude = {a}, mean = [{m[0] * SCALE}, {m[1] * SCALE}], sigma = {s * SCALE} }}"
+    k = side / 1.5
+    comps = ", ".join(f"{{ amplitude = {a}, mean = [{m[0] * k}, {m[1] * k}], sigma = {s * k} }}"
                       for a, m, s in zip(phi.amplitudes, phi.means, phi.sigmas))
-    path.write_text(f"""[region]
-vertices = [[0, 0], [{SIM_SIDE_M}, 0], [{SIM_SIDE_M}, {SIM_SIDE_M}], [0, {SIM_SIDE_M}]]
+    path.write_text(f"""[mission]
+altitude = {2.5 * side / SIM_SIDE_M}
+
+[region]
+vertices = [[0, 0], [{side}, 0], [{side}, {side}], [0, {side}]]
 
 [density]
 floor = {phi.floor}
 components = [{comps}]
 
 [coverage]
-radius = {0.5 * SCALE}
+radius = {0.5 * k}
 gain = 2.0
 
 [safety]
@@ -116,12 +123,14 @@ def grid_images(mission: Path, n: int, dest: Path) -> Path:
 
 
 def run_scenario(preset: str, n: int, work: Path) -> dict:
-    mission = mission_toml(preset, work / f"{preset}.toml")
+    side = SIDES.get(n, SIM_SIDE_M)
+    k = side / 1.5
+    mission = mission_toml(preset, side, work / f"{preset}.toml")
     truth = GaussianMixture.preset(preset)
-    truth = GaussianMixture(truth.amplitudes, truth.means * SCALE, truth.sigmas * SCALE, truth.floor)
-    region = Region([[0, 0], [SIM_SIDE_M, 0], [SIM_SIDE_M, SIM_SIDE_M], [0, SIM_SIDE_M]])
-    cov = Coverage(region, truth, radius=0.5 * SCALE)
-    row: dict = {"scenario": f"{preset} n = {n}"}
+    truth = GaussianMixture(truth.amplitudes, truth.means * k, truth.sigmas * k, truth.floor)
+    region = Region([[0, 0], [side, 0], [side, side], [0, side]])
+    cov = Coverage(region, truth, radius=0.5 * k)
+    row: dict = {"scenario": f"{preset} n = {n} ({side:g} m)"}
     outs = {}
     for name, learn in (("learned", True), ("known", False)):
         print(f"  {preset} n={n}: flying {name} ...", file=sys.stderr, flush=True)

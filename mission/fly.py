@@ -196,6 +196,16 @@ def sim_layout(cfg, n: int, seed: int = 0):
         D = np.linalg.norm(P[:, None] - P[None], axis=-1) + np.eye(n) * 1e9
         if D.min() >= gap:
             return P
+    # many vehicles for the area (16 on a 12 m square, 1.85 m apart): a whole draw almost never fits, so place
+    # them one at a time, each drawn until it is clear of those placed (the draws above kept as they were)
+    for _ in range(200):
+        placed: list[np.ndarray] = []
+        for _ in range(200 * n):
+            q = region.sample(1, rng)[0]
+            if all(np.linalg.norm(q - p) >= gap for p in placed):
+                placed.append(q)
+                if len(placed) == n:
+                    return np.array(placed)
     raise InputError(f"--sim {n}: cannot place {n} vehicles {gap:.2f} m apart in the region")
 
 
