@@ -16,7 +16,8 @@ once per cycle, between two steps of the pure :class:`~mission.supervisor.Superv
    process's GIL while setpoints are due) and is merged back;
 4. **density** -- on a new fit, or when the samples' coverage of Q has grown by
    :data:`COVERAGE_STEP`, the controller is handed :func:`covphoto.learn.control_density`
-   (:meth:`LearningController.set_density`).
+   (:meth:`LearningController.set_density`); a fit that moved phi by more than the settle tolerance
+   restarts its stages.
 
 The worker runs one job at a time, in order; the loop never waits for it (it collects what is done).
 The supervisor sees only a :class:`LearningController`: its ``advance()`` does not let the mission end
@@ -308,7 +309,10 @@ class InFlightLearning:
         if refitted or cov >= self._coverage_at_density + COVERAGE_STEP or (cov >= 1.0 > self._coverage_at_density):
             self._coverage_at_density = cov
             density = learn.control_density(self.state)
-            self.controller.set_density(density, restart=refitted)
+            # a refit that moved phi restarts the stages; a quiet one (under the settle tolerance) lets the
+            # refinement run on: its landscape barely changed
+            moved = refitted and self.state.changes[-1] >= self.settings.settle_tol
+            self.controller.set_density(density, restart=moved)
             if refitted:
                 e = self.state.estimate
                 change = self.state.changes[-1]
