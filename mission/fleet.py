@@ -342,9 +342,10 @@ class Fleet:
             # the uniform grid of as many agents is the baseline the configuration should beat
             costs = {"H_h": float(ev.H_h), "H_g": float(ev.H_g), "upper": float(ev.upper),
                      "grid_H_h": float(grid.H_h)}
-        captures = [c for r in self.runners for c in r.vehicle.captures()]
-        if self.learning is not None:  # the final image set; the learning images are counted in `learning`
-            captures = [c for c in captures if (c.vehicle, c.index) not in self.learning.seen]
+        if self.learning is None:
+            captures = [c for r in self.runners for c in r.vehicle.captures()]
+        else:  # the final image set; the learning images are counted in `learning`
+            captures = [c for r in self.runners for c in self.learning.final_records(r.name, r.vehicle.captures())]
         self._record_result(captures, final, active_names, costs, cycles)
         gaps = [g for g in (self._stream_gap(r.vehicle) for r in self.runners) if g is not None]
         result = FleetResult(
@@ -394,7 +395,11 @@ class Fleet:
             r.name, s.position if s.position_valid else None, s.velocity, s.altitude, s.mode,
             offboard=s.phase == Phase.VELOCITY or s.mode == "OFFBOARD", heartbeat_age=s.heartbeat_age,
             battery=s.battery, own=True, ready=r.step == Step.FLYING and not self._is_busy(r),
-            busy=self._is_busy(r), captures=len(r.vehicle.captures()))
+            busy=self._is_busy(r), captures=self._captures(r))
+
+    def _captures(self, r: Runner) -> int:
+        n = len(r.vehicle.captures())
+        return n if self.learning is None else self.learning.final_count(r.name, n)
 
     def _event(self, e: Event) -> None:
         level = {"WARN": logging.WARNING, "ERROR": logging.ERROR}.get(e.level, logging.INFO)
@@ -439,8 +444,7 @@ class Fleet:
             for n in c.capture:
                 runners[n].vehicle.trigger_capture()
             if self.learning is not None and sup.phase in (SupervisorPhase.FLYING, SupervisorPhase.SETTLING):
-                # holding: no more triggers, but the images still on their way are learning images, not final ones
-                self._learn(now, runners, capture=sup.phase is SupervisorPhase.FLYING)
+                self._learn(now, runners, capture=sup.phase is SupervisorPhase.FLYING)  # no trigger once holding
             if c.positions:
                 cycles += 1
                 names = list(c.positions)

@@ -6,7 +6,10 @@ once per cycle, between two steps of the pure :class:`~mission.supervisor.Superv
 
 1. **capture** -- every vehicle under control with a camera is triggered every
    :func:`covphoto.learn.cadence` seconds (r / v_max: successive footprints overlap at full speed),
-   through the vehicles' own capture path (the MAVLink camera protocol; the emulator's world camera);
+   through the vehicles' own capture path (the MAVLink camera protocol; the emulator's world camera),
+   or slower: not while its previous image is still on its way or in SIFT.  A vehicle's first
+   ``triggered`` images (by image index) are the learning ones, whenever they arrive; any later one
+   belongs to the synchronised capture (:meth:`InFlightLearning.final_count`);
 2. **features** -- each new image (a :class:`~mission.vehicle.CaptureRecord` with a local file and a
    geotag) goes to a worker process that runs SIFT on it (:func:`covphoto.photogrammetry.feature_pixels`);
    its keypoints, put on the ground through the pinhole, become per-sub-square counts at the geotag
@@ -187,6 +190,7 @@ class LearningController:
 
 @dataclass
 class _Pending:
+    name: str
     record: CaptureRecord
     future: Future
 
@@ -230,7 +234,9 @@ class InFlightLearning:
         self._pending: list[_Pending] = []
         self._refit: Future | None = None
         self._coverage_at_density = 0.0
+        #: learning images triggered, and through (SIFT done, failed or unusable), per vehicle
         self.triggered: dict[str, int] = {}
+        self._done: dict[str, int] = {}
         self.failed = 0
         #: images whose features are in the samples
         self.images = 0
@@ -258,27 +264,32 @@ class InFlightLearning:
                 # the vehicles' shots are spread over one period, not all at once
                 k = len(self._next_shot)
                 due = self._next_shot[n] = now + self.period * ((k * 0.618) % 1.0)
-            if now >= due:
+            # the cadence, or slower: a vehicle whose last image is not through SIFT yet waits (the camera and the
+            # worker set the pace when they cannot keep up, and no backlog of stale images builds up)
+            if now >= due and self.triggered.get(n, 0) <= self._done.get(n, 0):
                 vehicles[n].trigger_capture()
                 self.triggered[n] = self.triggered.get(n, 0) + 1
                 self._next_shot[n] = max(due + self.period, now)
         for n, v in vehicles.items():
-            for rec in v.captures():
-                key = (rec.vehicle or n, rec.index)
+            # a vehicle's first triggered[n] images (by index) are ours; any later one is the final capture
+            for rec in sorted(v.captures(), key=lambda r: r.index)[: self.triggered.get(n, 0)]:
+                key = (n, rec.index)
                 if key in self.seen:
                     continue
                 self.seen.add(key)
                 path = local_path(rec.file_url)
                 if not rec.ok or rec.position is None or path is None:
+                    self._done[n] = self._done.get(n, 0) + 1
                     continue
                 self.files.append(path)
-                self._pending.append(_Pending(rec, self.executor.submit(self.features, path)))
+                self._pending.append(_Pending(n, rec, self.executor.submit(self.features, path)))
         before = self.state
         still: list[_Pending] = []
         for p in self._pending:
             if not p.future.done():
                 still.append(p)
                 continue
+            self._done[p.name] = self._done.get(p.name, 0) + 1
             try:
                 uv, size = p.future.result()
             except Exception as exc:  # one unreadable image is not the flight's end
@@ -326,6 +337,18 @@ class InFlightLearning:
             lines.append(f"phi settled after {self.state.fits} refits ({self.images} images)")
         self.controller.settled = settled
         return lines
+
+    def final_count(self, name: str, records: int) -> int:
+        """How many of a vehicle's ``records`` reported images are not learning ones (the supervisor's count).
+
+        Its first ``triggered`` images are the learning ones, whenever they arrive, so this rises only with
+        an image triggered after them: the synchronised capture is not satisfied by a late learning image.
+        """
+        return max(0, records - self.triggered.get(name, 0))
+
+    def final_records(self, name: str, records: list[CaptureRecord]) -> list[CaptureRecord]:
+        """The final set's images among a vehicle's ``records``: those after its learning images, by index."""
+        return sorted(records, key=lambda r: r.index)[self.triggered.get(name, 0):]
 
     # -- results ----------------------------------------------------------------------------
 

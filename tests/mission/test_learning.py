@@ -41,6 +41,7 @@ class ScriptedCameras:
         self.records: dict[str, list[CaptureRecord]] = {n: [] for n in plant.names}
         self.where: dict[str, np.ndarray] = {}
         self.times: list[float] = []
+        self.shots: dict[str, int] = {}
         self.now = 0.0
 
     def vehicle(self, name: str) -> _Camera:
@@ -65,7 +66,7 @@ class _Camera:
     def trigger_capture(self) -> None:
         c = self.cams
         i = c.plant.names.index(self.name)
-        k = len(c.records[self.name])
+        k = c.shots[self.name] = c.shots.get(self.name, -1) + 1  # the camera numbers its images at the trigger
         path = f"/virtual/{self.name}/{k:04d}.png"
         c.where[path] = c.plant.p[i].copy()
         c.times.append(c.now)
@@ -301,3 +302,50 @@ def test_a_learning_mission_without_a_world_names_the_flag_and_agent_refuses():
     args = parser.parse_args(["--connect", "udpin://127.0.0.1:9", "--system-id", "1", "--density", "learn"])
     with pytest.raises(InputError, match="covphoto fly"):
         agent.run(args)
+
+
+class HeldExecutor(InlineExecutor):
+    """Jobs wait until the test releases them (a worker that is behind)."""
+
+    def __init__(self) -> None:
+        self.jobs: list = []
+
+    def submit(self, fn, /, *args, **kwargs):
+        from concurrent.futures import Future
+
+        f: Future = Future()
+        self.jobs.append((f, fn, args))
+        return f
+
+    def release(self) -> None:
+        for f, fn, args in self.jobs:
+            f.set_result(fn(*args))
+        self.jobs = []
+
+
+def test_a_slow_worker_slows_the_cadence_and_late_images_stay_learning_ones():
+    plant = Plant(STARTS[:2])
+    cams = ScriptedCameras(plant, PHI1_6M)
+    ex = HeldExecutor()
+    lrn = InFlightLearning(REGION, learn.LearnSettings(radius=R), LearningController(fleet_controller(PHI1_6M)),
+                           1.0, executor=ex, features=cams.features)
+    vehicles = {n: cams.vehicle(n) for n in plant.names}
+    for k in range(200):  # 10 s, five periods, with SIFT stuck
+        cams.now = k * 0.05
+        lrn.cycle(cams.now, vehicles, plant.names)
+    assert lrn.triggered == {n: 1 for n in plant.names}  # one image each in the pipeline, no backlog
+    ex.release()
+    for k in range(200, 300):
+        cams.now = k * 0.05
+        lrn.cycle(cams.now, vehicles, plant.names)
+    assert all(v == 2 for v in lrn.triggered.values()) and lrn.images == 2
+    # the synchronised capture: one more image per vehicle, reported while a learning one is still missing
+    n = plant.names[0]
+    recs = cams.records[n]
+    late, recs[:] = recs[-1], recs[:-1]  # its second learning image has not arrived yet
+    vehicles[n].trigger_capture()  # the final one
+    assert lrn.final_count(n, len(cams.records[n])) == 0  # not counted as the final capture...
+    recs.append(late)
+    assert lrn.final_count(n, len(recs)) == 1  # ...until an image beyond the learning ones is there
+    final = lrn.final_records(n, recs)
+    assert [r.index for r in final] == [2]
