@@ -91,12 +91,15 @@ def fly(mission: Path, n: int, images: Path, learn: bool, log: Path) -> dict:
 
 
 def final_set(out: dict, dest: Path) -> Path:
-    """The final image set (one per vehicle) alone in ``dest``."""
+    """The final image set alone in ``dest``: one image per vehicle, its first of the synchronised capture (a
+    camera that reported late was triggered twice at the same hold; the second image would add points)."""
     dest.mkdir(parents=True, exist_ok=True)
-    for c in out["captures"]:
-        u = urlparse(c["file_url"])
-        if c["ok"] and u.scheme == "file":
-            shutil.copy(unquote(u.path), dest)
+    first: dict[str, dict] = {}
+    for c in sorted(out["captures"], key=lambda c: c["index"]):
+        if c["ok"] and urlparse(c["file_url"]).scheme == "file":
+            first.setdefault(c["vehicle"], c)
+    for c in first.values():
+        shutil.copy(unquote(urlparse(c["file_url"]).path), dest)
     return dest
 
 
