@@ -18,7 +18,8 @@ and the uniform grid of N is imaged by the same camera.  Columns:
 - ``converge s``: seconds of the coverage phase until convergence (``flight_s``);
 - ``images``: images taken for learning; ``points``: 3D points that ``covphoto reconstruct`` gets from the
   final image set (one image per vehicle), learned / known / grid;
-- ``min sep``: the smallest pairwise distance in flight (m; the separation is 1 m).
+- ``min sep``: the smallest pairwise distance under control (m; the separation is 1 m), and in brackets to
+  the end of the landing (the hold and AUTO.LAND keep no one apart); each flight's JSON is kept beside its log.
 
 Run::
 
@@ -87,7 +88,14 @@ def fly(mission: Path, n: int, images: Path, learn: bool, log: Path) -> dict:
            "--image-dir", str(images)] + (["--density", "learn"] if learn else [])
     with open(log, "w") as err:
         p = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=err, text=True, timeout=1200)
-    return json.loads(p.stdout)
+    log.with_suffix(".json").write_text(p.stdout)
+    out = json.loads(p.stdout)
+    # the fleet's min_separation runs to the landing (AUTO.LOITER / AUTO.LAND keep no one apart); the control
+    # phase's is on its once-a-second log lines
+    seps = [float(line.split("min sep ")[1].split()[0]) for line in log.read_text().splitlines()
+            if " t=" in line and "min sep " in line]
+    out["control_min_separation"] = seps[-1] if seps else float("nan")
+    return out
 
 
 def final_set(out: dict, dest: Path) -> Path:
@@ -141,7 +149,8 @@ def run_scenario(preset: str, n: int, work: Path) -> dict:
         row[f"{name} outcome"] = out["outcome"]
         row[f"{name} H_h"] = cov.evaluate(np.array(out["final"])).H_h if out["final"] else float("nan")
         row[f"{name} s"] = out["flight_s"] if out["outcome"] == "converged" else float("nan")
-        row[f"{name} min sep"] = out["min_separation"]
+        row[f"{name} min sep"] = out["control_min_separation"]
+        row[f"{name} min sep all"] = out["min_separation"]
         print(f"  reconstructing {name} ...", file=sys.stderr, flush=True)
         row[f"{name} points"] = reconstruct(final_set(out, work / f"{name}-final"), work / f"{name}-sfm")
     row["grid H_h"] = cov.evaluate(grid_configuration(region, n)).H_h
@@ -158,7 +167,7 @@ def run_scenario(preset: str, n: int, work: Path) -> dict:
 
 def table(rows: list[dict]) -> str:
     head = ("| scenario | peak err m | k | H_h learned | H_h known | H_h grid | vs known | converge s learned / known "
-            "| images | points learned / known / grid | min sep learned / known |")
+            "| images | points learned / known / grid | min sep learned / known (to the landing) |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         vs = r["learned H_h"] / r["known H_h"] - 1
@@ -166,7 +175,8 @@ def table(rows: list[dict]) -> str:
             f"| {r['scenario']} | {r['peak err']:.2f} | {r['k']} | {r['learned H_h']:.1f} | {r['known H_h']:.1f} | "
             f"{r['grid H_h']:.1f} | {100 * vs:+.1f} % | {r['learned s']:.0f} / {r['known s']:.0f} | {r['images']} | "
             f"{r['learned points']} / {r['known points']} / {r['grid points']} | "
-            f"{r['learned min sep']:.2f} / {r['known min sep']:.2f} |")
+            f"{r['learned min sep']:.2f} / {r['known min sep']:.2f} "
+            f"({r['learned min sep all']:.2f} / {r['known min sep all']:.2f}) |")
     return "\n".join(lines)
 
 
