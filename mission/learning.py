@@ -170,6 +170,7 @@ class LearningController:
             self.waiting = False
 
     def advance(self) -> bool:
+        """The next stage; after the last, True (fly on, holding) until :attr:`settled`, then False (the end)."""
         if self.inner.advance():
             return True
         if self.settled:
@@ -178,6 +179,7 @@ class LearningController:
         return True
 
     def restart(self) -> None:
+        """Back to the first stage (the supervisor: the fleet changed)."""
         self.inner.restart()
         self.waiting = False
 
