@@ -53,7 +53,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def add_mission_flags(parser: argparse.ArgumentParser, rate_help: str) -> None:
     """The flags that override a mission file, shared by ``fly`` and ``agent`` (see :func:`build_config`)."""
-    parser.add_argument("--density", help="density preset (phi1, phi2) or a density file (.toml or .json)")
+    parser.add_argument("--density", help="density preset (phi1, phi2), a density file (.toml or .json), or 'learn': "
+                                          "learn phi in flight from the SIFT features of images taken on the way")
     parser.add_argument("--region", help="xmin,ymin,xmax,ymax in metres, or a GeoJSON/KML polygon file")
     parser.add_argument("--radius", type=float, help="field-of-view radius r, metres")
     parser.add_argument("--altitude", type=float, help="flight altitude, metres above take-off")
@@ -123,8 +124,13 @@ def build_config(args: argparse.Namespace):
     else:
         cfg = sim_mission() if getattr(args, "sim", None) is not None else default_mission()
     over: dict[str, Any] = {"allow_implausible": True} if allow else {}
-    if args.density:
+    if args.density == "learn":
+        # the fleet starts flat; the density the mission named stays the world a simulated camera images
+        over.update(learn=True, density={"floor": 1.0, "components": []},
+                    world_density=cfg.world_density if cfg.learn else cfg.density)
+    elif args.density:
         over["density"] = parse_density_arg(args.density)
+        over["learn"] = False
     if args.region:
         verts, origin = parse_region_arg(args.region, cfg.origin, allow)
         from covphoto import Region
@@ -190,6 +196,16 @@ def sim_layout(cfg, n: int, seed: int = 0):
         D = np.linalg.norm(P[:, None] - P[None], axis=-1) + np.eye(n) * 1e9
         if D.min() >= gap:
             return P
+    # many vehicles for the area (16 on a 12 m square, 1.85 m apart): a whole draw almost never fits, so place
+    # them one at a time, each drawn until it is clear of those placed (the draws above kept as they were)
+    for _ in range(200):
+        placed: list[np.ndarray] = []
+        for _ in range(200 * n):
+            q = region.sample(1, rng)[0]
+            if all(np.linalg.norm(q - p) >= gap for p in placed):
+                placed.append(q)
+                if len(placed) == n:
+                    return np.array(placed)
     raise InputError(f"--sim {n}: cannot place {n} vehicles {gap:.2f} m apart in the region")
 
 
@@ -244,9 +260,13 @@ def run(args: argparse.Namespace, simulator: Callable[..., Any] | None = None) -
         with stop_on_signals(stop):
             result = fleet.run()
     out = result.to_dict()
+    if fleet.learning is not None:
+        # the image folder holds the final set, as without learning (what `covphoto reconstruct` is given)
+        out["learning"]["image_folders"] = set_aside(fleet.learning.files)
     out["mission"] = {"source": cfg.source, "backend": cfg.backend, "n": len(cfg.vehicles), "radius": cfg.radius,
                       "altitude": cfg.altitude, "rate_hz": cfg.rate_hz, "min_separation": cfg.min_separation,
-                      "max_speed": cfg.max_speed, "gain": cfg.gain, "sim": args.sim}
+                      "max_speed": cfg.max_speed, "gain": cfg.gain, "sim": args.sim,
+                      "density": "learn" if cfg.learn else "known"}
     # every output of the run, named where an operator finds it: the recording and the image folders
     out["recording"] = str(rec.path) if getattr(rec, "path", None) else None
     out["image_folders"] = capture_folders(out["captures"])
@@ -258,6 +278,33 @@ def run(args: argparse.Namespace, simulator: Callable[..., Any] | None = None) -
     from mission.outcome import Outcome, exit_status
 
     return exit_status(Outcome.ABORTED if stop.is_set() else result.outcome, landed)
+
+
+#: Subfolder that the images taken for learning phi go to, beside the final set.
+LEARNING_FOLDER = "learning"
+
+
+def set_aside(files: list[str]) -> list[str]:
+    """Move the local image files taken for learning phi into a :data:`LEARNING_FOLDER` subfolder of theirs.
+
+    Returns the subfolders, in first-image order.  A file that is gone or cannot be moved stays where it is.
+    """
+    from pathlib import Path
+
+    folders: dict[str, None] = {}
+    for f in files:
+        p = Path(f)
+        if not p.is_file():
+            continue
+        dest = p.parent / LEARNING_FOLDER
+        try:
+            dest.mkdir(exist_ok=True)
+            p.replace(dest / p.name)
+        except OSError as exc:
+            log.warning("mission: could not set aside learning image %s: %s", p, exc)
+            continue
+        folders[str(dest)] = None
+    return list(folders)
 
 
 def capture_folders(captures: list[dict[str, Any]]) -> list[str]:
@@ -320,6 +367,14 @@ def _print_summary(out: dict[str, Any]) -> None:
     ms = out["min_separation"]
     print(f"  smallest pairwise distance in flight: {ms:.3f} m" if ms is not None else "  no pairwise distance seen")
     print(f"  captures: {len(out['captures'])}")
+    lr = out.get("learning")
+    if lr:
+        peaks = ", ".join(f"({c['mean'][0]:.2f}, {c['mean'][1]:.2f}) sigma {c['sigma']:.2f}"
+                          for c in lr["learned_density"]["components"]) or "none"
+        print(f"  phi learned from {lr['images']} images ({lr['samples']} samples, {lr['fits']} refits, "
+              f"{'settled' if lr['settled'] else 'not settled'}): peaks {peaks}; costs above are under it")
+        for folder in lr.get("image_folders") or []:
+            print(f"  learning images: {folder}")
     for name, v in out["vehicles"].items():
         pos = v["position"]
         p = "-" if pos is None else f"({pos[0]:.3f}, {pos[1]:.3f})"
