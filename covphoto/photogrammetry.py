@@ -109,6 +109,22 @@ class _DatabaseCounter:
             self.progress(self.phase, self.total, self.total)
 
 
+def _keypoint_counts(db: Path) -> dict[str, int]:
+    """Keypoints per image name, read from COLMAP's database with SQLite itself.
+
+    ``pycolmap.Database.open`` right after ``extract_features`` once failed on a loaded machine with "No
+    registered database factory succeeded" (its open does not wait for a busy file); a plain read-only
+    SQLite connection waits for the lock instead.
+    """
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=30.0)
+    try:
+        rows = con.execute("SELECT images.name, COALESCE(keypoints.rows, 0) FROM images "
+                           "LEFT JOIN keypoints ON keypoints.image_id = images.image_id").fetchall()
+    finally:
+        con.close()
+    return {str(name): int(n) for name, n in rows}
+
+
 @dataclass(frozen=True)
 class ModelSummary:
     """One reconstructed model: registered image names and 3D point count."""
@@ -355,9 +371,7 @@ def reconstruct(image_dir: str | os.PathLike, work_dir: str | os.PathLike, camer
                                   reader_options=reader,
                                   extraction_options=_extraction_options(num_threads, max_features),
                                   device=pycolmap.Device.cpu)
-    with pycolmap.Database.open(str(db)) as database:
-        features = {im.name: int(database.num_keypoints_for_image(im.image_id))
-                    for im in database.read_all_images()}
+    features = _keypoint_counts(db)
     if len(good) < 2:
         return _empty(len(names), names, "one image cannot be reconstructed", t0, features)
 
