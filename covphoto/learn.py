@@ -33,8 +33,9 @@ Why it converges
 * **The settle test** (:func:`settled`) needs the samples to cover ``coverage_goal`` of Q and the last
   ``settle_fits`` refits each to move the estimate by less than ``settle_tol`` (RMS change over Q relative to
   the estimate's RMS).  A fleet that has gathered photographs the same cells again and no refit comes: once
-  ``stall_images`` images in a row add no cell, the last refit's change alone decides.  The mission then ends
-  as any mission: configuration converged, then the capture.
+  ``stall_images`` images in a row add no cell, one more refit takes in any cell sampled since the last one,
+  and then that refit's change alone decides (or nothing is left that could move the estimate).  The
+  mission then ends as any mission: configuration converged, then the capture (:mod:`mission.learning`).
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ from types import MappingProxyType
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
 
 from covphoto.density import GaussianMixture
 from covphoto.errors import InputError
@@ -221,6 +223,10 @@ class Samples:
             bins[key] = (sx + x, sy + y, sv + val, n + 1)
         return Samples(self.cell, MappingProxyType(bins))
 
+    def __reduce__(self) -> tuple:
+        # a mapping proxy does not pickle: the flight loop hands the learner to its worker process
+        return (_samples, (self.cell, dict(self.bins)))
+
     def __len__(self) -> int:
         """Number of sampled cells (the fit's N)."""
         return len(self.bins)
@@ -241,8 +247,13 @@ class Samples:
         if not len(self):
             return 0.0
         P, _ = self.arrays()
-        d2 = ((grid[:, None, :] - P[None, :, :]) ** 2).sum(-1)
-        return float((d2.min(axis=1) <= radius**2).mean())
+        # a k-d tree: the flight loop asks after every image, and the dense M x N distances took 35 ms at N = 320
+        d, _ = cKDTree(P).query(grid, k=1, distance_upper_bound=radius * (1 + 1e-9) + 1e-12)
+        return float((d <= radius).mean())
+
+
+def _samples(cell: float, bins: dict) -> Samples:
+    return Samples(cell, MappingProxyType(bins))
 
 
 @dataclass(frozen=True)
@@ -297,9 +308,23 @@ def observe(state: Learner, points: ArrayLike, values: ArrayLike) -> Learner:
 
 
 def refit_due(state: Learner) -> bool:
-    """True when enough new cells have been sampled since the last fit (and enough for any fit)."""
+    """True when enough new cells have been sampled since the last fit (and enough for any fit).
+
+    Once the samples have stalled (:func:`stalled`), any new cell is enough: no more will come,
+    and the estimate should hold what the last ones said.
+    """
     n = len(state.samples)
-    return n >= MIN_CELLS and n - state.cells_at_fit >= state.settings.refit_every
+    new = n - state.cells_at_fit
+    return n >= MIN_CELLS and (new >= state.settings.refit_every or (new > 0 and stalled(state)))
+
+
+def merge_fit(state: Learner, fitted: Learner) -> Learner:
+    """``state`` with the fit of ``fitted``, a refit of an earlier ``state`` (run elsewhere, e.g. a worker).
+
+    The samples added since that refit started are kept; they count for the next one.
+    """
+    return replace(state, estimate=fitted.estimate, fits=fitted.fits, cells_at_fit=fitted.cells_at_fit,
+                   changes=fitted.changes)
 
 
 def relative_change(a: GaussianMixture, b: GaussianMixture, grid: NDArray[np.float64]) -> float:
@@ -363,7 +388,8 @@ def settled(state: Learner) -> bool:
 
     Stopped moving: the last ``settle_fits`` refits each changed phi by less than
     ``settle_tol``; or, once the samples have stalled (no new cell, so no refit will
-    come), the last refit did (the first fit, from the prior, never counts).
+    come), the last refit did, or it already holds every sampled cell (nothing is left
+    that could move it).
     """
     s = state.settings
     if coverage(state) < s.coverage_goal or not state.changes:
@@ -371,7 +397,7 @@ def settled(state: Learner) -> bool:
     last = state.changes[-s.settle_fits:]
     if len(last) == s.settle_fits and all(c < s.settle_tol for c in last):
         return True
-    return stalled(state) and state.changes[-1] < s.settle_tol
+    return stalled(state) and (state.changes[-1] < s.settle_tol or state.cells_at_fit == len(state.samples))
 
 
 def step(state: Learner, points: ArrayLike, values: ArrayLike) -> Learner:

@@ -109,6 +109,22 @@ class _DatabaseCounter:
             self.progress(self.phase, self.total, self.total)
 
 
+def _keypoint_counts(db: Path) -> dict[str, int]:
+    """Keypoints per image name, read from COLMAP's database with SQLite itself.
+
+    ``pycolmap.Database.open`` right after ``extract_features`` once failed on a loaded machine with "No
+    registered database factory succeeded" (its open does not wait for a busy file); a plain read-only
+    SQLite connection waits for the lock instead.
+    """
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=30.0)
+    try:
+        rows = con.execute("SELECT images.name, COALESCE(keypoints.rows, 0) FROM images "
+                           "LEFT JOIN keypoints ON keypoints.image_id = images.image_id").fetchall()
+    finally:
+        con.close()
+    return {str(name): int(n) for name, n in rows}
+
+
 @dataclass(frozen=True)
 class ModelSummary:
     """One reconstructed model: registered image names and 3D point count."""
@@ -223,6 +239,59 @@ def count_features(images: list[str | os.PathLike], num_threads: int = 1, max_fe
     return counts
 
 
+#: Longest side (px) an image is shrunk to before :func:`feature_pixels` runs SIFT: what a density sample needs.
+SAMPLE_SIDE_PX = 400
+
+_SAMPLE_EXTRACTOR: Any = None
+
+
+def feature_pixels(path: str | os.PathLike, max_side: int = SAMPLE_SIDE_PX, max_features: int = 8192
+                   ) -> tuple[np.ndarray, tuple[int, int]]:
+    """SIFT keypoint positions of one image, for a density sample (``density = "learn"``).
+
+    The image is shrunk so that its longer side is at most ``max_side`` pixels before SIFT runs
+    (an 800 px image costs 0.3-0.8 s of SIFT, a 400 px one 0.07-0.17 s: phi learned in flight
+    counts features per sub-square of each footprint, it needs their density, not every one),
+    and the keypoints are scaled back to the full image's pixels.
+
+    Parameters
+    ----------
+    path : path-like
+        The image file.
+    max_side : int
+        Longest side SIFT sees (px); 0 keeps the full image.
+    max_features : int
+        SIFT's cap on keypoints (as :func:`count_features`).
+
+    Returns
+    -------
+    uv : ndarray, shape (K, 2)
+        Keypoint centres (x right, y down) in the full image's pixels (COLMAP's convention:
+        pixel centres at +0.5); empty for an unreadable image.
+    size : tuple of int
+        The full image's (width, height); (0, 0) when unreadable.
+    """
+    import pycolmap
+
+    global _SAMPLE_EXTRACTOR
+    colmap_logging()
+    bitmap = pycolmap.Bitmap.read(str(path), False) if Path(path).is_file() else None
+    if bitmap is None or bitmap.is_empty:
+        return np.zeros((0, 2)), (0, 0)
+    w, h = int(bitmap.width), int(bitmap.height)
+    scale = 1.0
+    if max_side and max(w, h) > max_side:
+        scale = max_side / max(w, h)
+        bitmap.rescale(max(1, round(w * scale)), max(1, round(h * scale)))
+    if _SAMPLE_EXTRACTOR is None:  # one extractor per process: creating it costs more than a small image
+        _SAMPLE_EXTRACTOR = pycolmap.FeatureExtractor.create(_extraction_options(1, max_features),
+                                                             device=pycolmap.Device.cpu)
+    keypoints, _ = _SAMPLE_EXTRACTOR.extract(bitmap)
+    uv = np.array([[k.x, k.y] for k in keypoints], float).reshape(-1, 2)
+    sx, sy = w / bitmap.width, h / bitmap.height
+    return uv * [sx, sy], (w, h)
+
+
 def _empty(n: int, names: list[str], message: str, t0: float, features: dict[str, int] | None = None
            ) -> ReconstructionResult:
     return ReconstructionResult(images=n, points=0, registered=0, discarded=n, discarded_images=tuple(names),
@@ -302,9 +371,7 @@ def reconstruct(image_dir: str | os.PathLike, work_dir: str | os.PathLike, camer
                                   reader_options=reader,
                                   extraction_options=_extraction_options(num_threads, max_features),
                                   device=pycolmap.Device.cpu)
-    with pycolmap.Database.open(str(db)) as database:
-        features = {im.name: int(database.num_keypoints_for_image(im.image_id))
-                    for im in database.read_all_images()}
+    features = _keypoint_counts(db)
     if len(good) < 2:
         return _empty(len(names), names, "one image cannot be reconstructed", t0, features)
 

@@ -1,4 +1,10 @@
-"""End-to-end flights against the in-process simulator (sim/): whole missions, faults, SIGINT, agents."""
+"""End-to-end flights against the in-process simulator (sim/) in real time, over UDP.
+
+Only what is about real time runs here by default: a real SIGINT to the real process, and the setpoint
+stream under a stalled controller.  The fault drills (kill, low battery, OFFBOARD loss, timeout, stop) fly
+the same Fleet on virtual time in ``test_fleet_virtual.py``; the Quick start command flies in
+``tests/photo/test_fly_images.py``.
+"""
 
 from __future__ import annotations
 
@@ -20,6 +26,7 @@ from flying import FAST, PHI1_6M, SQUARE_6M, fast_mission, fast_mission_file, fl
 
 from covphoto.cli import main  # noqa: E402
 from mission.fly import sim_layout  # noqa: E402
+from mission.outcome import Outcome  # noqa: E402
 
 SQUARE = Region(SQUARE_6M)
 #: Drills start once the PX4-like fleet flies: it takes ~12 s to pass its pre-arm checks, climb and start OFFBOARD.
@@ -105,7 +112,7 @@ def test_quick_start_converges_captures_and_lands(capsys):
     assert Region.rectangle(0.0, 0.0, side, side).contains(np.array(out["final"]), tol=0.3).all()
 
 
-@pytest.mark.extended  # the PX4 kill drill of the default run flies the same fault on real PX4
+@pytest.mark.extended  # test_fleet_virtual flies the same drill through the same Fleet on virtual time
 @pytest.mark.slow
 def test_killed_vehicle_is_dropped_and_the_rest_converge_and_capture(capsys, mission_file):
     rc, out = fly_cli(capsys, mission_file, "--sim", "5", "--kill", f"2@{FLYING_S:g}")
@@ -120,19 +127,11 @@ def test_killed_vehicle_is_dropped_and_the_rest_converge_and_capture(capsys, mis
     assert out["costs"]["H_h"] < grid_H_h(4)
 
 
-def test_timeout_exits_3_and_is_not_converged(capsys, mission_file):
-    rc, out = fly_cli(capsys, mission_file, "--sim", "3", "--timeout", "2")
-    assert rc == 3, out["reason"]
-    assert not out["converged"] and out["outcome"] == "timeout" and out["reason"] == "timeout"
-    assert out["captures"] == []
-    assert_all_down(out)
-
-
 @pytest.mark.slow
 def test_sigint_holds_and_lands_everyone(tmp_path):
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "covphoto.cli", "fly", fast_mission_file(tmp_path / "m.toml"), "--sim", "4", "--json"],
+        [sys.executable, "-m", "covphoto.cli", "fly", fast_mission_file(tmp_path / "m.toml"), "--sim", "2", "--json"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     deadline = time.monotonic() + 60
     seen = ""
@@ -197,34 +196,24 @@ def test_setpoint_stream_never_pauses_when_the_controller_is_slow():
     from mission.config import build_coverage
     from mission.controller import FleetController
 
-    cfg = fast_mission(controller="paper")
+    # 10 s of control with a stall every fifth step is the test (convergence is test_fleet_virtual's); the
+    # timeout then holds and lands everyone, as convergence would
+    cfg = fast_mission(controller="paper", converge_timeout_s=10.0)
     layout = sim_layout(cfg, 3, seed=2)
     slow = SlowController(FleetController(build_coverage(cfg), cfg.gain, cfg.max_speed, "paper"))
-    result, fleet = fly_centralised(cfg, layout, controller=slow)
+    # quicker pre-flight checks, take-off and landing than PX4's: only the wait is saved
+    quick = {"COM_DISARM_LAND": 0.5, "MPC_TKO_SPEED": 3.0, "MPC_LAND_SPEED": 2.0, "MPC_TKO_RAMP_T": 1.0,
+             "MPC_LAND_CRWL": 2.0}
+    result, fleet = fly_centralised(cfg, layout, controller=slow, sim_kw={"params": quick, "prearm_delay": 0.5})
     assert slow.stalled >= 5
-    assert result.converged and result.max_stream_gap_s < 0.2
+    assert result.outcome in (Outcome.TIMEOUT, Outcome.CONVERGED) and result.flight_s >= 5.0
+    assert result.max_stream_gap_s < 0.2
+    assert all(v["landed"] for v in result.vehicles.values())
     # the vehicles agree: none ever fell out of OFFBOARD (PX4 would after COM_OF_LOSS_T without setpoints)
     for v in fleet.vehicles:
         modes = [m for _, m in v.mode_log]
         k = modes.index("OFFBOARD")
         assert modes[k + 1] == "AUTO.LAND", modes  # left only for the landing (the hold is in OFFBOARD)
-
-
-@pytest.mark.slow
-def test_low_battery_sends_that_vehicle_home_and_the_rest_carry_on():
-    cfg = fast_mission()
-    layout = sim_layout(cfg, 4, seed=3)
-    result, fleet = fly_centralised(cfg, layout, sim_kw={"params": {"RTL_RETURN_ALT": 1.5}},
-                                    at=[(FLYING_S, lambda f: f.drain_battery(1, 0.0, level=0.18))])
-    v = result.vehicles["sys2"]
-    assert any(e.startswith("returning") for e in v["events"]), v["events"]
-    assert v["step"] == "done" and v["landed"] and not v["armed"]
-    assert "AUTO.RTL" in [m for _, m in fleet.vehicles[1].mode_log]
-    # it landed where it took off (to the PX4-like descent's drift)
-    assert np.linalg.norm(np.array(v["position"]) - layout[1]) < 1.0
-    assert result.converged and sorted(result.active) == ["sys1", "sys3", "sys4"]
-    assert len(result.captures) == 3
-    assert all(s["landed"] for s in result.vehicles.values())
 
 
 @pytest.mark.extended  # tests/agents runs agent processes
@@ -249,20 +238,3 @@ def test_covphoto_agent_processes_fly_their_own_vehicles(mission_file):
     for r in res:
         assert r["converged"] and r["landed"] and r["step"] == "done" and len(r["captures"]) == 1
         assert r["min_separation"] >= FAST["min_separation"]
-
-
-@pytest.mark.slow
-def test_vehicle_that_leaves_offboard_is_put_back_once_then_held_and_landed():
-    cfg = fast_mission()
-    layout = sim_layout(cfg, 3, seed=4)
-    # a 1.6 s link cut: PX4 leaves OFFBOARD after COM_OF_LOSS_T = 1 s, the heartbeat gap stays under 3 s
-    cut = (lambda f: f.cut_link(0, 1.6))
-    result, fleet = fly_centralised(cfg, layout, at=[(FLYING_S, cut), (FLYING_S + 8.0, cut)])
-    ev = result.vehicles["sys1"]["events"]
-    assert any("switching back once" in e for e in ev), ev
-    assert any("under velocity control again" in e for e in ev), ev
-    assert any("left velocity control again: holding, then landing" in e for e in ev), ev
-    assert result.vehicles["sys1"]["step"] == "done" and result.vehicles["sys1"]["landed"]
-    modes = [m for _, m in fleet.vehicles[0].mode_log]
-    assert modes.count("OFFBOARD") == 2 and "AUTO.LAND" in modes
-    assert all(v["landed"] for v in result.vehicles.values())
