@@ -47,9 +47,9 @@ def test_whole_mission_converges_captures_and_lands(monkeypatch):
     assert len(result.captures) == 3 and all(c.ok for c in result.captures)
     assert result.min_separation >= cfg.min_separation
     assert result.costs["H_h"] < 0.7 * build_coverage(cfg).evaluate(layout).H_h  # far better than at the start
-    for v in fleet.vehicles:  # none fell out of OFFBOARD on its own: it left when told to hold
-        modes = [m for _, m in v.mode_log]
-        assert modes[modes.index("OFFBOARD") + 1] == "AUTO.LOITER", modes
+    for v in fleet.vehicles:  # none fell out of OFFBOARD on its own: held and descended in it, then the
+        modes = [m for _, m in v.mode_log]  # landing's hand-over to AUTO.LAND near the ground
+        assert modes.count("OFFBOARD") == 1 and modes[modes.index("OFFBOARD") + 1] == "AUTO.LAND", modes
 
 
 def test_killed_vehicle_is_dropped_and_the_rest_converge_and_capture(monkeypatch):
