@@ -60,7 +60,8 @@ class LocalFrame:
     The backend keeps ``origin`` (the fleet's), ``home_offset`` (a configured offset, or None),
     ``_local_origin`` (GPS_GLOBAL_ORIGIN, the local frame's own origin), ``_first_home`` ((home, its local
     NED) of the first HOME_POSITION), ``_home_fallback`` (no origin came in time: use that home),
-    ``_z_ground`` (local z at arming), ``_offset_cache`` and ``_lock``.
+    ``_z_ground`` (local z at arming), ``_local`` (the latest LOCAL_POSITION_NED), ``_z_target`` (the local z
+    setpoint), ``_offset_cache`` and ``_lock``.
     """
 
     def _offset(self) -> np.ndarray | None:
@@ -93,3 +94,15 @@ class LocalFrame:
         if self._first_home is not None:  # joined a vehicle already in the air: its first home
             return self._first_home[1][2] - z
         return -z
+
+    def _aim_altitude(self, altitude: float) -> None:
+        """Set ``_z_target`` (local z) to ``altitude`` metres above the take-off point; xy is left as it is.
+
+        No-op before the first LOCAL_POSITION_NED. Takes the lock.
+        """
+        with self._lock:
+            if self._local is None:
+                return
+            z_now = self._local[2]
+            ground = self._z_ground if self._z_ground is not None else z_now + self._altitude(z_now)
+            self._z_target = ground - altitude

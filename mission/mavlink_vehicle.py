@@ -604,14 +604,6 @@ class MavlinkVehicle(LocalFrame, Vehicle):
             self.set_mode(MODE_LOITER, timeout)
         self._stop_stream()
 
-    def _set_altitude(self, altitude: float) -> None:
-        """The altitude setpoint, metres above the take-off point (the xy setpoint is left as it is)."""
-        with self._lock:
-            if self._local is None:
-                return
-            z_now = self._local[2]
-            ground = self._z_ground if self._z_ground is not None else z_now + self._altitude(z_now)
-            self._z_target = ground - altitude
 
     def _descend(self, timeout: float) -> None:
         """Descend in OFFBOARD at the held xy to the handover altitude (:mod:`mission.landing`: PX4's AUTO.LAND
@@ -627,7 +619,7 @@ class MavlinkVehicle(LocalFrame, Vehicle):
                  *s.position)
         with self._lock:
             start = self._altitude(self._z_target) if self._z_target is not None else s.altitude
-        if not fly_descent(self.clock, DESCENT, start, self._set_altitude, lambda: self.state().altitude,
+        if not fly_descent(self.clock, DESCENT, start, self._aim_altitude, lambda: self.state().altitude,
                            timeout):
             log.info("%s: altitude %s at the end of the descent: AUTO.LAND from here", self._name,
                      self.state().altitude)

@@ -579,12 +579,7 @@ class MavsdkVehicle(LocalFrame, Vehicle):
             start = self._altitude(self._z_target) if self._z_target is not None else s.altitude
 
         def set_altitude(alt: float) -> None:
-            with self._lock:
-                if self._local is None:
-                    return
-                z_now = self._local[2]
-                ground = self._z_ground if self._z_ground is not None else z_now + self._altitude(z_now)
-                self._z_target = ground - alt
+            self._aim_altitude(alt)
             self.set_setpoint(xy, np.zeros(2))  # MAVSDK streams the latest setpoint: give it the new z
 
         if not fly_descent(self.clock, DESCENT, start, set_altitude, lambda: self.state().altitude, timeout):
