@@ -26,17 +26,24 @@ _COVERAGE: Any = None
 PARENT_POLL_S = 0.5
 
 
-def _init(coverage: Any, parent: int) -> None:
-    global _COVERAGE
-    _COVERAGE = coverage
-    # A terminal's Ctrl-C or hang-up reaches the whole process group: the parent turns those into "hold and
-    # land", and needs this worker for the rest of the flight, so the worker ignores them (it used to print
-    # a KeyboardInterrupt traceback, or die under a hang-up and take the controller with it).  It ends when
-    # the parent shuts the pool down, or on its own as soon as the parent is gone (even SIGKILLed).
+def _detach_from_terminal(parent: int) -> None:
+    """In a flight's worker process: ignore the terminal's signals, and exit as soon as ``parent`` is gone.
+
+    A terminal's Ctrl-C or hang-up reaches the whole process group: the parent turns those into "hold and
+    land", and needs its workers for the rest of the flight, so they ignore them (the controller's used to
+    print a KeyboardInterrupt traceback, or die under a hang-up and take the controller with it).  A worker
+    ends when the parent shuts its pool down, or on its own as soon as the parent is gone (even SIGKILLed).
+    """
     for sig in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None)):
         if sig is not None:
             signal.signal(sig, signal.SIG_IGN)
     threading.Thread(target=_exit_with_parent, args=(parent,), name="parent watch", daemon=True).start()
+
+
+def _init(coverage: Any, parent: int) -> None:
+    global _COVERAGE
+    _COVERAGE = coverage
+    _detach_from_terminal(parent)
     from covphoto import raster
 
     raster.enable_disk_cache()  # load the compiled kernels (0.2 s) rather than compile them in every worker (2 s)

@@ -6,7 +6,7 @@ Take-off: the vehicle enters OFFBOARD the moment it is up, on a position setpoin
 two neighbours whose homes are 2 m apart came within 0.80 m of each other; OFFBOARD on a position setpoint
 tracks within 0.1-0.3 m.
 
-Landing: descend at the held xy to a few centimetres, AUTO.LAND touches down, disarm at once.
+Landing: descend at the held xy to 0.25 m, AUTO.LAND touches down, disarm at once.
 
 Why not the autopilot's land mode: on PX4 SITL (SIH) AUTO.LAND tracks its own horizontal target poorly --
 measured from PX4's own POSITION_TARGET_LOCAL_NED against LOCAL_POSITION_NED and SIH's ground truth, vehicles
@@ -41,7 +41,7 @@ class Descent:
     towards ``floor_m`` below the take-off point; the vehicle is handed to the autopilot's land mode (touchdown
     detection, disarm) once its measured altitude is below ``handover_m``, or ``slack_s`` after the setpoint
     reached the floor.  PX4's land detector did not declare a vehicle landed in OFFBOARD (three vehicles, 6 s
-    on the ground, PX4 SITL), so the last few centimetres are AUTO.LAND's.
+    on the ground, PX4 SITL), so the last 0.25 m are AUTO.LAND's.
 
     Attributes
     ----------

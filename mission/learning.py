@@ -114,23 +114,11 @@ def worker_executor() -> Executor:
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    from mission.compute import _terminal_signals_ignored
+    from mission.compute import _detach_from_terminal, _terminal_signals_ignored
 
     with _terminal_signals_ignored():  # a terminal's Ctrl-C is the fleet's to handle (mission.compute)
-        return ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
-                                   initargs=(os.getpid(),))
-
-
-def _worker_init(parent: int) -> None:
-    import signal
-    import threading
-
-    from mission.compute import _exit_with_parent
-
-    for sig in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None)):
-        if sig is not None:
-            signal.signal(sig, signal.SIG_IGN)
-    threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True).start()
+        return ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_detach_from_terminal, initargs=(os.getpid(),))
 
 
 def _sift(path: str) -> tuple[np.ndarray, tuple[int, int]]:

@@ -604,7 +604,6 @@ class MavlinkVehicle(LocalFrame, Vehicle):
             self.set_mode(MODE_LOITER, timeout)
         self._stop_stream()
 
-
     def _descend(self, timeout: float) -> None:
         """Descend in OFFBOARD at the held xy to the handover altitude (:mod:`mission.landing`: PX4's AUTO.LAND
         drifts 0.5-0.9 m); AUTO.LAND then touches down.
