@@ -57,6 +57,10 @@ class _Staged:
         self._kappa = None
         return True
 
+    def describe(self) -> str:
+        """What the stage after a converged one does (the supervisor's event text)."""
+        return f"refining H_h (stage {self.stage})"
+
     def restart(self) -> None:
         """Back to stage 1 (the fleet changed: a vehicle was dropped or came back)."""
         self.stage = 1

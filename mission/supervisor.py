@@ -86,8 +86,12 @@ class Controller(Protocol):
         """Move to the next stage after a stage converged; False if it was the last.
 
         True without a next stage keeps the mission flying (:class:`mission.learning.LearningController`
-        while the estimate of phi still moves); an optional ``describe() -> str`` says what comes next.
+        while the estimate of phi still moves); :meth:`describe` says what comes next.
         """
+        ...
+
+    def describe(self) -> str:
+        """What the fleet does after :meth:`advance` returned True (the text of the supervisor's event)."""
         ...
 
     def restart(self) -> None:
@@ -108,6 +112,9 @@ class OneStage:
 
     def advance(self) -> bool:
         return False
+
+    def describe(self) -> str:
+        return f"stage {self.stage}"
 
     def restart(self) -> None:
         """Nothing to reset."""
@@ -552,10 +559,8 @@ class Supervisor:
         if not self._refs_still(now, active) or not self._arrived(now, active, neighbours):
             return
         if self.controller.advance():
-            # a controller may say what comes next (mission.learning: holding until phi's estimate settles)
-            describe = getattr(self.controller, "describe", None)
-            then = describe() if callable(describe) else f"refining H_h (stage {self.controller.stage})"
-            c.events.append(Event(now, f"stage converged after {t:.1f} s: {then}", kind="stage"))
+            c.events.append(Event(now, f"stage converged after {t:.1f} s: {self.controller.describe()}",
+                                  kind="stage"))
             self._ref_hist.clear()
             return
         self.converged_at = now

@@ -246,6 +246,9 @@ class _AgentGoTo:
         self.stage += 1
         return True
 
+    def describe(self) -> str:
+        return f"refining H_h (stage {self.stage})"
+
     def restart(self) -> None:
         self.stage = 1
 

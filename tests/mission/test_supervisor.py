@@ -47,6 +47,9 @@ class GoTo:
         self.stage += 1
         return True
 
+    def describe(self) -> str:
+        return f"refining H_h (stage {self.stage})"
+
     def restart(self) -> None:
         self.stage = 1
         self.restarts += 1
