@@ -67,8 +67,13 @@ def colmap_logging() -> None:
 class _DatabaseCounter:
     """Reports the rows of one COLMAP database table while a pycolmap call fills it.
 
-    COLMAP keeps its database in SQLite WAL mode, so a read-only connection from
-    this thread neither blocks nor is blocked by the writer.
+    pycolmap links its own copy of SQLite, and two SQLite libraries in one process must not share a live
+    database (sqlite.org, "How To Corrupt An SQLite Database File", 2.2.1): POSIX locks are per process,
+    so a normal connection of Python's SQLite takes itself for the database's only user and resets the
+    WAL index (``-shm``) that COLMAP's copy has mapped -- the reader then died with SIGBUS in one of a few
+    loaded runs.  So the count opens the file ``immutable``: no lock, no WAL index, only the pages COLMAP
+    has checkpointed into the main file (the count lags the writer by up to a checkpoint, about a
+    thousand pages; the phase's end reports the total).
     """
 
     def __init__(self, db: Path, table: str, phase: str, total: int, progress: Progress | None,
@@ -80,12 +85,12 @@ class _DatabaseCounter:
 
     def _count(self) -> int | None:
         try:
-            con = sqlite3.connect(f"file:{self.db}?mode=ro", uri=True, timeout=0.2)
+            con = sqlite3.connect(f"file:{self.db}?mode=ro&immutable=1", uri=True, timeout=0.2)
             try:
                 return int(con.execute(f"SELECT COUNT(*) FROM {self.table}").fetchone()[0])
             finally:
                 con.close()
-        except sqlite3.Error:  # not created yet, or busy: try again next period
+        except sqlite3.Error:  # not created yet, or a page torn by the writer: try again next period
             return None
 
     def _run(self) -> None:
@@ -114,7 +119,8 @@ def _keypoint_counts(db: Path) -> dict[str, int]:
 
     ``pycolmap.Database.open`` right after ``extract_features`` once failed on a loaded machine with "No
     registered database factory succeeded" (its open does not wait for a busy file); a plain read-only
-    SQLite connection waits for the lock instead.
+    SQLite connection waits for the lock instead.  Read after COLMAP's call has returned and closed the
+    database, never beside it (two SQLite libraries in one process: see :class:`_DatabaseCounter`).
     """
     con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=30.0)
     try:
