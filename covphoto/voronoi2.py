@@ -133,7 +133,10 @@ def second_order_cells(P: NDArray[np.float64], region: Region) -> list[Cell]:
                         V = V[:0]
                         break
                     continue
-                b = sq[w] - sq[v]
+                # unit normal: the clip's tolerance is then a distance, whatever the agents' spacing (with
+                # agents 6e-8 m apart the raw a . q - b stayed within it across all of Q)
+                na = float(np.hypot(a[0], a[1]))
+                a, b = a / na, (sq[w] - sq[v]) / na
                 planes.append((w, a, b))
                 V = clip_halfplane(V, a, b)
                 if len(V) < 3:

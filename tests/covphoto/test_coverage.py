@@ -1,6 +1,6 @@
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
 from covphoto import Coverage, GaussianMixture, InputError, Region, random_configuration
@@ -40,6 +40,8 @@ def test_lemma2_holds_for_every_configuration(P, name, r):
 
 @settings(max_examples=40, deadline=None)
 @given(configs)
+# found by hypothesis: two coincident agents and a third 6e-8 m away (the clip's tolerance was not a distance)
+@example(np.array([(0.0, 0.0), (0.0, 0.0), (0.0, 5.960464477539063e-08)]))
 def test_exact_cells_partition_q(P):
     cells = second_order_cells(P, SQUARE)
     assert sum(c.area for c in cells) == pytest.approx(SQUARE.area, rel=1e-9)
