@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from mission.clock import Clock, MonotonicClock, wait_until
+from mission.clock import Clock, MonotonicClock, wait_on, wait_until
 from mission.tello_link import TelloChannel, TelloError, TelloLink, TelloRefused, TelloTimeout
 from mission.tello_pose import MissionPadPose, MocapMavlinkPose, MocapUdpJsonPose, PadLocation, Pose, PoseSource
 from mission.vehicle import (CaptureRecord, CommandDenied, Phase, Vehicle, VehicleError, VehicleState, VehicleTimeout,
@@ -178,6 +178,7 @@ class TelloVehicle(Vehicle):
         self._busy = 0  # blocking flight commands in progress: no rc meanwhile
         self._streaming = False
         self._closed = threading.Event()
+        self._wake = threading.Condition()  # notified by close(): the sender stops at once
         self._captures: list[CaptureRecord] = []
         self._capture_seq = 0
         self._texts: list[str] = []
@@ -330,7 +331,7 @@ class TelloVehicle(Vehicle):
 
             self._command("downvision 1")
             if self._decoder is None:
-                self._decoder = VideoDecoder(self.name, clock=self.clock.now)
+                self._decoder = VideoDecoder(self.name, clock=self.clock)
                 self.channel.on_video(self._decoder.feed)
             self._command("streamon")
         if not wait_until(self.clock, lambda: self._pose() is not None, max(0.1, deadline - self.clock.now())):
@@ -552,7 +553,7 @@ class TelloVehicle(Vehicle):
 
     def _send_loop(self) -> None:
         period = 1.0 / self.stream_rate_hz
-        next_t = time.monotonic()
+        next_t = self.clock.now()
         while not self._closed.is_set():
             self._watch_landed()
             with self._lock:
@@ -568,17 +569,19 @@ class TelloVehicle(Vehicle):
                     a, b = rc_from_velocity(sp, heading, self.top_speed)
                 self.channel.send_nowait(f"rc {a} {b} 0 0")
                 self.rc_sent += 1
-                self.stream_times.append(time.monotonic())
+                self.stream_times.append(self.clock.now())
             elif flying and not busy and self.clock.now() - self.channel.last_sent > self.keepalive_s:
                 self.channel.send_nowait("rc 0 0 0 0")
                 self.keepalives += 1
             next_t += period
-            delay = next_t - time.monotonic()
+            now = self.clock.now()
+            delay = next_t - now
             if delay < -period:
-                next_t = time.monotonic()
+                next_t = now
                 delay = 0.0
             if delay > 0:
-                self._closed.wait(delay)
+                # on the real clock close() wakes it at once; a virtual clock's sleep is this one wait
+                wait_on(self.clock, self._wake, self._closed.is_set, delay, poll=delay)
 
     def _lost_link(self) -> None:
         """No state for ``lost_link_s``: stop the stream and keep-alive, send ``land`` blind a few times.
@@ -644,7 +647,7 @@ class TelloVehicle(Vehicle):
             vehicle=self.name,
             index=index,
             ok=ok,
-            time=time.time(),
+            time=getattr(self.clock, "unix", time.time)(),  # UNIX time: the clock's, else the host's
             relative_alt=None if pose is None else pose.alt,
             position=None if pose is None else (pose.east, pose.north),
             quaternion=quat,
@@ -668,6 +671,8 @@ class TelloVehicle(Vehicle):
         with self._lock:
             self._streaming = False
         self._closed.set()
+        with self._wake:
+            self._wake.notify_all()
         try:
             self._sender.join(timeout=1.0)
             if self._decoder is not None:
@@ -783,6 +788,7 @@ def make_tello_fleet(
     clock: Clock | None = None,
     capture_dir: str | os.PathLike | None = None,
     stream_rate_hz: float = 20.0,
+    transport: Any = None,
 ) -> TelloFleet:
     """Build the Tello fleet of a mission file (``covphoto fly --backend tello``).
 
@@ -803,6 +809,9 @@ def make_tello_fleet(
     clock : Clock
     capture_dir : path
         Where photos are written.
+    transport : mission.tello_link.Transport, optional
+        The link's datagrams; by default UDP sockets on ``bind`` and the three ports (tests on virtual
+        time give the emulator's in-memory transport).
     """
     opt = validate_tello_options(options or {})
     clock = clock or MonotonicClock()
@@ -847,7 +856,8 @@ def make_tello_fleet(
             int(opt.get("command_port", 8889)),
             int(opt.get("state_port", 8890)),
             None if not opt.get("camera", True) else int(opt.get("video_port", 11111)),
-            clock=clock.now,
+            clock=clock,
+            transport=transport,
         )
     except OSError as exc:  # e.g. another Tello program holds UDP 8889/8890/11111
         pose.close()
@@ -894,7 +904,12 @@ def set_station_mode(
 
 
 def open_tello_vehicles(
-    cfg: Any, clock: Clock, *, stream_rate_hz: float | None = None, capture_dir: str | os.PathLike | None = None
+    cfg: Any,
+    clock: Clock,
+    *,
+    stream_rate_hz: float | None = None,
+    capture_dir: str | os.PathLike | None = None,
+    transport: Any = None,
 ) -> tuple[list[Vehicle], Any]:
     """The hook for ``mission.backends.open_vehicles`` when ``cfg.backend == "tello"``.
 
@@ -904,6 +919,7 @@ def open_tello_vehicles(
     :func:`make_tello_fleet`).  Photos go to ``tello.capture_dir``, by default
     ``RUNS_DIR/tello-<UTC time>/`` (``<name>_<index>.png`` plus a ``.json`` pose), RUNS_DIR
     being ``$COVPHOTO_RUNS_DIR`` or ``runs`` as for the recordings; ``fly`` names the folder at the end.
+    ``transport`` is :func:`make_tello_fleet`'s (UDP by default).
     """
     opts = dict((getattr(cfg, "extra", None) or {}).get("tello", {}))
     if not (capture_dir or opts.get("capture_dir")):
@@ -919,6 +935,7 @@ def open_tello_vehicles(
         clock=clock,
         capture_dir=capture_dir or opts.get("capture_dir"),
         stream_rate_hz=stream_rate_hz or 20.0,
+        transport=transport,
     )
     return list(fleet.vehicles), fleet.close
 

@@ -25,14 +25,16 @@ resent a bounded number of times.
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
-import queue
 import socket
 import threading
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
+
+from mission.clock import Clock, MonotonicClock, wait_on
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +43,9 @@ STATE_PORT = 8890
 VIDEO_PORT = 11111
 
 Address = tuple[str, int]
+
+#: How often a command waiting for its reply looks for it on a virtual clock, s (the real one blocks).
+REPLY_POLL_S = 0.005
 
 
 class TelloError(RuntimeError):
@@ -211,7 +216,8 @@ class TelloChannel:
         self.link = link
         self.name = name
         self.address = address
-        self._replies: queue.Queue[tuple[float, bytes]] = queue.Queue()
+        self._replies: collections.deque[tuple[float, bytes]] = collections.deque()
+        self._reply_cv = threading.Condition()
         self._command_lock = threading.Lock()
         self._state: TelloState | None = None
         self._state_lock = threading.Lock()
@@ -233,7 +239,9 @@ class TelloChannel:
     # -- receive side (called from the link's threads) -------------------------
 
     def _on_reply(self, data: bytes, now: float) -> None:
-        self._replies.put((now, data))
+        with self._reply_cv:
+            self._replies.append((now, data))
+            self._reply_cv.notify_all()
 
     def _on_state(self, data: bytes, now: float) -> None:
         st = parse_state(data, received=now)
@@ -265,7 +273,7 @@ class TelloChannel:
     def state_age(self) -> float:
         """Seconds since the last state line (``inf`` if none yet)."""
         st = self.state
-        return math.inf if st is None else self.link.clock() - st.received
+        return math.inf if st is None else self.link.clock.now() - st.received
 
     def on_state(self, fn: Callable[[TelloState], None]) -> None:
         """Call ``fn(state)`` for every state line (from the receiver thread)."""
@@ -279,7 +287,7 @@ class TelloChannel:
     def send_nowait(self, command: str) -> None:
         """Send a command that gets no reply (``rc a b c d``)."""
         self.link._send(command, self.address)
-        self.last_sent = self.link.clock()
+        self.last_sent = self.link.clock.now()
         self.stats["sent"] += 1
 
     def send(self, command: str, timeout: float = 1.0, retries: int = 2) -> str:
@@ -307,11 +315,10 @@ class TelloChannel:
             for attempt in range(1 + retries):
                 self._drain()
                 self.link._send(command, self.address)
-                self.last_sent = self.link.clock()
+                self.last_sent = self.link.clock.now()
                 self.stats["sent"] += 1
-                try:
-                    _, data = self._replies.get(timeout=timeout)
-                except queue.Empty:
+                data = self._await_reply(timeout)
+                if data is None:
                     self.stats["timeouts"] += 1
                     log.warning("%s: no reply to %r (attempt %d/%d)", self.name, command, attempt + 1, 1 + retries)
                     continue
@@ -339,56 +346,60 @@ class TelloChannel:
                 return reply
             raise TelloTimeout(f"{self.name}: {command!r}: {last} after {1 + retries} attempts")
 
+    def _await_reply(self, timeout: float) -> bytes | None:
+        """The next reply within ``timeout`` seconds of the link's clock, else None (a virtual clock's time
+        on a virtual clock: :func:`mission.clock.wait_on`)."""
+        if not wait_on(self.link.clock, self._reply_cv, lambda: bool(self._replies), timeout, poll=REPLY_POLL_S):
+            return None
+        with self._reply_cv:
+            return self._replies.popleft()[1]
+
     def _drain(self) -> None:
-        while True:
-            try:
-                self._replies.get_nowait()
-            except queue.Empty:
-                return
+        with self._reply_cv:
+            self._replies.clear()
 
 
-class TelloLink:
-    """The host's UDP sockets, shared by every Tello of a fleet.
+class Transport(Protocol):
+    """How a :class:`TelloLink` sends and receives datagrams (:class:`UdpTransport` on a real network).
+
+    ``start(deliver)`` begins delivering what arrives as ``deliver(kind, data, source)``, ``kind`` being
+    ``"reply"`` (the command port), ``"state"`` or ``"video"``; ``sendto`` sends from the command port.
+    """
+
+    command_address: Address
+    state_port: int
+    video_port: int | None
+
+    def start(self, deliver: Callable[[str, bytes, Address], None]) -> None: ...
+
+    def sendto(self, data: bytes, address: Address) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class UdpTransport:
+    """The host's three SDK sockets, each with a receiver thread.
 
     Parameters
     ----------
     bind_host : str
-        Local address to bind (``"0.0.0.0"`` for a real fleet, ``"127.0.0.1"`` in tests).
+        Local address to bind.
     command_port, state_port, video_port : int
-        Local ports; 0 picks a free one (tests).  The SDK defaults are 8889,
-        8890 and 11111; a drone only sends state and video to other ports
-        after ``port STATE VIDEO`` (see :meth:`nonstandard_ports`).
-    clock : callable
-        Monotonic time source in seconds.
+        Local ports (0: a free one; ``video_port`` None: no video socket).
     """
 
-    def __init__(
-        self,
-        bind_host: str = "0.0.0.0",
-        command_port: int = COMMAND_PORT,
-        state_port: int = STATE_PORT,
-        video_port: int | None = VIDEO_PORT,
-        clock: Callable[[], float] = time.monotonic,
-    ) -> None:
-        self.clock = clock
-        self._channels: list[TelloChannel] = []
-        self._by_addr: dict[Address, TelloChannel] = {}
-        self._lock = threading.Lock()
+    def __init__(self, bind_host: str, command_port: int, state_port: int, video_port: int | None) -> None:
         self._closed = threading.Event()
-        self.unmatched = 0
         self._cmd = self._bind(bind_host, command_port)
-        self._state = self._bind(bind_host, state_port)
-        self._video = None if video_port is None else self._bind(bind_host, video_port, rcvbuf=4 << 20)
-        self._threads = [
-            threading.Thread(target=self._recv_loop, args=(self._cmd, "reply"), name="tello-replies", daemon=True),
-            threading.Thread(target=self._recv_loop, args=(self._state, "state"), name="tello-state", daemon=True),
-        ]
-        if self._video is not None:
-            self._threads.append(
-                threading.Thread(target=self._recv_loop, args=(self._video, "video"), name="tello-video", daemon=True)
-            )
-        for t in self._threads:
-            t.start()
+        try:
+            self._state = self._bind(bind_host, state_port)
+            self._video = None if video_port is None else self._bind(bind_host, video_port, rcvbuf=4 << 20)
+        except OSError:
+            self._cmd.close()
+            if getattr(self, "_state", None) is not None:
+                self._state.close()
+            raise
+        self._threads: list[threading.Thread] = []
 
     @staticmethod
     def _bind(host: str, port: int, rcvbuf: int | None = None) -> socket.socket:
@@ -413,6 +424,95 @@ class TelloLink:
     def video_port(self) -> int | None:
         """Local port of the video socket (None if video is off)."""
         return None if self._video is None else self._video.getsockname()[1]
+
+    def start(self, deliver: Callable[[str, bytes, Address], None]) -> None:
+        """Start the receiver threads, handing each datagram to ``deliver(kind, data, source)``."""
+        socks = [(self._cmd, "reply"), (self._state, "state")] + ([(self._video, "video")] if self._video else [])
+        self._threads = [
+            threading.Thread(target=self._recv_loop, args=(sock, kind, deliver), name=f"tello-{kind}", daemon=True)
+            for sock, kind in socks
+        ]
+        for t in self._threads:
+            t.start()
+
+    def sendto(self, data: bytes, address: Address) -> None:
+        """Send one datagram from the command socket."""
+        self._cmd.sendto(data, address)
+
+    def _recv_loop(self, sock: socket.socket, kind: str, deliver: Callable[[str, bytes, Address], None]) -> None:
+        while not self._closed.is_set():
+            try:
+                data, src = sock.recvfrom(65536)
+            except TimeoutError:
+                continue
+            except OSError:
+                if self._closed.is_set():
+                    return
+                continue
+            deliver(kind, data, src)
+
+    def close(self) -> None:
+        """Stop the receiver threads and close the sockets (idempotent)."""
+        if self._closed.is_set():
+            return
+        self._closed.set()
+        for t in self._threads:
+            t.join(timeout=1.0)
+        for s in (self._cmd, self._state, self._video):
+            if s is not None:
+                s.close()
+
+
+class TelloLink:
+    """The host's SDK ports, shared by every Tello of a fleet.
+
+    Parameters
+    ----------
+    bind_host : str
+        Local address to bind (``"0.0.0.0"`` for a real fleet, ``"127.0.0.1"`` in tests).
+    command_port, state_port, video_port : int
+        Local ports; 0 picks a free one (tests).  The SDK defaults are 8889,
+        8890 and 11111; a drone only sends state and video to other ports
+        after ``port STATE VIDEO`` (see :meth:`nonstandard_ports`).
+    clock : Clock, optional
+        What replies are stamped with and waited on (:class:`~mission.clock.MonotonicClock` by default).
+    transport : Transport, optional
+        Where datagrams go; by default :class:`UdpTransport` on ``bind_host`` and the three ports
+        (which are then ignored when a transport is given).
+    """
+
+    def __init__(
+        self,
+        bind_host: str = "0.0.0.0",
+        command_port: int = COMMAND_PORT,
+        state_port: int = STATE_PORT,
+        video_port: int | None = VIDEO_PORT,
+        clock: Clock | None = None,
+        transport: Transport | None = None,
+    ) -> None:
+        self.clock: Clock = clock or MonotonicClock()
+        self._channels: list[TelloChannel] = []
+        self._by_addr: dict[Address, TelloChannel] = {}
+        self._lock = threading.Lock()
+        self._closed = threading.Event()
+        self.unmatched = 0
+        self._transport = transport or UdpTransport(bind_host, command_port, state_port, video_port)
+        self._transport.start(self._deliver)
+
+    @property
+    def command_address(self) -> Address:
+        """Local (host, port) of the command socket."""
+        return self._transport.command_address
+
+    @property
+    def state_port(self) -> int:
+        """Local port of the state socket."""
+        return self._transport.state_port
+
+    @property
+    def video_port(self) -> int | None:
+        """Local port of the video socket (None if video is off)."""
+        return self._transport.video_port
 
     def nonstandard_ports(self) -> bool:
         """True if state/video must be redirected with ``port STATE VIDEO``."""
@@ -443,42 +543,32 @@ class TelloLink:
 
     def _send(self, command: str, address: Address) -> None:
         try:
-            self._cmd.sendto(command.encode("ascii"), address)
+            self._transport.sendto(command.encode("ascii"), address)
         except OSError as exc:  # e.g. network unreachable: the caller's timeout handles it
             log.warning("send %r to %s failed: %s", command, address, exc)
 
-    def _recv_loop(self, sock: socket.socket, kind: str) -> None:
-        while not self._closed.is_set():
-            try:
-                data, src = sock.recvfrom(65536)
-            except TimeoutError:
-                continue
-            except OSError:
-                if self._closed.is_set():
-                    return
-                continue
-            ch = self._match(src)
-            if ch is None:
-                self.unmatched += 1
-                continue
-            now = self.clock()
-            if kind == "reply":
-                ch._on_reply(data, now)
-            elif kind == "state":
-                ch._on_state(data, now)
-            else:
-                ch._on_video(data)
+    def _deliver(self, kind: str, data: bytes, src: Address) -> None:
+        """One datagram from the transport (its receiver thread, or the virtual clock's delivery)."""
+        if self._closed.is_set():
+            return
+        ch = self._match(src)
+        if ch is None:
+            self.unmatched += 1
+            return
+        now = self.clock.now()
+        if kind == "reply":
+            ch._on_reply(data, now)
+        elif kind == "state":
+            ch._on_state(data, now)
+        else:
+            ch._on_video(data)
 
     def close(self) -> None:
-        """Stop the receiver threads and close the sockets (idempotent)."""
+        """Stop receiving and close the transport (idempotent)."""
         if self._closed.is_set():
             return
         self._closed.set()
-        for t in self._threads:
-            t.join(timeout=1.0)
-        for s in (self._cmd, self._state, self._video):
-            if s is not None:
-                s.close()
+        self._transport.close()
 
     def __enter__(self) -> TelloLink:
         return self

@@ -9,7 +9,8 @@ from one of:
   are only eight): with several pads of one id the one that puts the drone
   nearest its last known position wins.  Between pads the last fix is carried
   forward with the state's velocities for a short time (dead reckoning).
-- :class:`MocapUdpJsonPose` - a motion-capture feed as plain UDP JSON, one
+- :class:`MocapUdpJsonPose` - a motion-capture feed as plain UDP JSON (parsed by
+  :class:`MocapJsonPose`, which a test can feed without a socket), one
   object per datagram: ``{"name": "tello1", "x": .., "y": .., "z": .., "yaw": ..}``
   (region frame: x east, y north, z up, metres; yaw radians counter-clockwise
   from east) or ``{"bodies": [{...}, ...]}``.
@@ -158,12 +159,15 @@ class MissionPadPose(PoseSource):
 
 
 class _MocapFeed(PoseSource):
-    """A pose source filled by a reader thread: subclasses provide ``_loop`` and ``_close_io``."""
+    """A pose source of published poses; a subclass with I/O runs a reader thread (``_loop``, ``_close_io``)."""
 
-    def _start(self, thread_name: str) -> None:
+    def __init__(self) -> None:
         self._poses: dict[str, Pose] = {}
         self._lock = threading.Lock()
         self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _start(self, thread_name: str) -> None:
         self._thread = threading.Thread(target=self._loop, name=thread_name, daemon=True)
         self._thread.start()
 
@@ -171,7 +175,7 @@ class _MocapFeed(PoseSource):
         raise NotImplementedError
 
     def _close_io(self) -> None:
-        raise NotImplementedError
+        """Release the I/O (nothing without any)."""
 
     def _publish(self, poses: Sequence[tuple[str, Pose]]) -> None:
         with self._lock:
@@ -185,11 +189,51 @@ class _MocapFeed(PoseSource):
         if self._stop.is_set():
             return
         self._stop.set()
-        self._thread.join(timeout=1.0)
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
         self._close_io()
 
 
-class MocapUdpJsonPose(_MocapFeed):
+class MocapJsonPose(_MocapFeed):
+    """Poses from motion-capture JSON datagrams handed to :meth:`feed` (the format: the module docstring).
+
+    No I/O of its own: :class:`MocapUdpJsonPose` feeds it from a UDP socket; a test on virtual time
+    feeds it directly.
+
+    Parameters
+    ----------
+    clock : callable
+        Host time source, seconds (poses are stamped on arrival).
+    """
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
+        super().__init__()
+        self.clock = clock
+        self.bad_datagrams = 0
+
+    def feed(self, data: bytes | str) -> None:
+        """One datagram: publish its bodies, stamped now; a malformed one is counted and dropped whole."""
+        now = self.clock()
+        try:
+            doc = json.loads(data)
+            bodies = doc["bodies"] if isinstance(doc, dict) and "bodies" in doc else [doc]
+            parsed = []
+            for b in bodies:
+                vals = [float(b["x"]), float(b["y"]), float(b.get("z", math.nan))]
+                yaw = b.get("yaw")
+                heading = None if yaw is None else float(yaw)
+                if not all(math.isfinite(v) for v in vals[:2]) or (heading is not None and not math.isfinite(heading)):
+                    raise ValueError("non-finite pose")
+                parsed.append(
+                    (str(b["name"]), Pose(vals[0], vals[1], vals[2] if math.isfinite(vals[2]) else None, heading, now))
+                )
+        except (ValueError, KeyError, TypeError):
+            self.bad_datagrams += 1
+            return
+        self._publish(parsed)
+
+
+class MocapUdpJsonPose(MocapJsonPose):
     """Poses from a motion-capture system as UDP JSON datagrams (see the module docstring).
 
     Parameters
@@ -201,11 +245,10 @@ class MocapUdpJsonPose(_MocapFeed):
     """
 
     def __init__(self, host: str = "0.0.0.0", port: int = 0, clock: Callable[[], float] = time.monotonic) -> None:
-        self.clock = clock
+        super().__init__(clock)
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind((host, port))
         self._sock.settimeout(0.2)
-        self.bad_datagrams = 0
         self._start("mocap-json")
 
     @property
@@ -221,29 +264,7 @@ class MocapUdpJsonPose(_MocapFeed):
                 continue
             except OSError:
                 return
-            now = self.clock()
-            try:
-                doc = json.loads(data)
-                bodies = doc["bodies"] if isinstance(doc, dict) and "bodies" in doc else [doc]
-                parsed = []
-                for b in bodies:
-                    vals = [float(b["x"]), float(b["y"]), float(b.get("z", math.nan))]
-                    yaw = b.get("yaw")
-                    heading = None if yaw is None else float(yaw)
-                    if not all(math.isfinite(v) for v in vals[:2]) or (
-                        heading is not None and not math.isfinite(heading)
-                    ):
-                        raise ValueError("non-finite pose")
-                    parsed.append(
-                        (
-                            str(b["name"]),
-                            Pose(vals[0], vals[1], vals[2] if math.isfinite(vals[2]) else None, heading, now),
-                        )
-                    )
-            except (ValueError, KeyError, TypeError):
-                self.bad_datagrams += 1
-                continue
-            self._publish(parsed)
+            self.feed(data)
 
     def _close_io(self) -> None:
         self._sock.close()
@@ -273,6 +294,7 @@ class MocapMavlinkPose(_MocapFeed):
         os.environ.setdefault("MAVLINK20", "1")  # ODOMETRY is a MAVLink 2 message
         from pymavlink import mavutil
 
+        super().__init__()
         self.clock = clock
         self._conn = mavutil.mavlink_connection(url, source_system=250, dialect="common")
         self._names = {int(sysid): name for name, sysid in bodies.items()}

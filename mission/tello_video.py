@@ -12,12 +12,15 @@ from __future__ import annotations
 import logging
 import queue
 import threading
-import time
-from collections.abc import Callable
 
 import numpy as np
 
+from mission.clock import Clock, MonotonicClock, wait_on
+
 log = logging.getLogger(__name__)
+
+#: How often a capture waiting for a new frame looks for one on a virtual clock, s (the real one blocks).
+FRAME_POLL_S = 0.01
 
 
 class VideoDecoder:
@@ -27,15 +30,16 @@ class VideoDecoder:
     ----------
     name : str
         For log lines.
-    clock : callable
-        Host time source, seconds (frames are stamped when decoded).
+    clock : Clock, optional
+        Host time (frames are stamped when decoded, and :meth:`frame_after` waits on it);
+        :class:`~mission.clock.MonotonicClock` by default.
     """
 
-    def __init__(self, name: str, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, name: str, clock: Clock | None = None) -> None:
         import av
 
         self.name = name
-        self.clock = clock
+        self.clock: Clock = clock or MonotonicClock()
         self._ctx = av.CodecContext.create("h264", "r")
         self._queue: queue.Queue[bytes | None] = queue.Queue(maxsize=4096)
         self._cv = threading.Condition()
@@ -67,7 +71,7 @@ class VideoDecoder:
                         img = frame.to_ndarray(format="rgb24")
                         with self._cv:
                             self._frame = img
-                            self._frame_time = self.clock()
+                            self._frame_time = self.clock.now()
                             self.frames += 1
                             self._cv.notify_all()
             except av.error.FFmpegError:  # a lost datagram corrupts a frame: skip to the next key frame
@@ -79,14 +83,12 @@ class VideoDecoder:
             return self._frame, self._frame_time
 
     def frame_after(self, t: float, timeout: float) -> tuple[np.ndarray, float] | None:
-        """Wait for a frame decoded after host time ``t``; None on timeout."""
-        deadline = time.monotonic() + timeout
+        """Wait for a frame decoded after host time ``t``; None on timeout (on the decoder's clock:
+        :func:`mission.clock.wait_on`)."""
+        if not wait_on(self.clock, self._cv, lambda: self._frame is not None and self._frame_time > t, timeout,
+                       poll=FRAME_POLL_S):
+            return None
         with self._cv:
-            while self._frame is None or self._frame_time <= t:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return None
-                self._cv.wait(left)
             return self._frame, self._frame_time
 
     def close(self) -> None:

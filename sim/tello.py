@@ -14,6 +14,11 @@ and one physics thread, the way real Tellos sit on a station-mode network:
   ``video_port`` (11111) of that host, from its command address;
 - ``port STATE VIDEO`` moves those two destination ports.
 
+With ``transport="memory"`` the same emulator has no socket and no thread: the
+host end is :meth:`TelloEmulator.memory_transport` (what ``mission.tello_link``
+sends through instead of its sockets) and time moves only in
+:meth:`TelloEmulator.advance`, so a test steps it on virtual time.
+
 What it models (SDK 2.0 semantics; figures that the SDK does not give are
 this emulator's choices and are named here):
 
@@ -49,6 +54,7 @@ this emulator's choices and are named here):
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import selectors
@@ -59,6 +65,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from sim.clock import ManualClock
 
 log = logging.getLogger(__name__)
 
@@ -523,14 +531,14 @@ class EmulatedTello:
 
 
 class TelloEmulator:
-    """N emulated Tellos on UDP, for tests and ``covphoto sim-tello``.
+    """N emulated Tellos on UDP, for tests and ``covphoto sim-tello``; or in memory on virtual time.
 
     Parameters
     ----------
     drones : sequence of EmulatedTello
         The drones.
     addresses : sequence of (host, port)
-        Where each listens for commands; port 0 picks a free one.
+        Where each listens for commands; port 0 picks a free one (in memory: 18889 + the drone's place).
     state_port, video_port : int
         Destination ports on the commanding host (SDK: 8890, 11111), until a
         drone is told otherwise with ``port``.
@@ -542,9 +550,14 @@ class TelloEmulator:
     physics_rate : float
         Hz of the flight model.
     clock : callable
-        Time source, seconds.
+        Time source, seconds (UDP only: in memory the emulator's own :class:`sim.clock.ManualClock` is the
+        time, see :meth:`now`).
     seed : int
         Seed of the fault dice.
+    transport : {"udp", "memory"}
+        "udp": a socket per drone and two threads (I/O, physics) in real time.  "memory": no sockets and
+        no thread; the host end is :meth:`memory_transport` (a ``mission.tello_link.Transport``) and time
+        moves only in :meth:`advance`, which runs the flight model, state lines and video up to a time.
     """
 
     def __init__(
@@ -558,11 +571,16 @@ class TelloEmulator:
         physics_rate: float = 50.0,
         clock: Callable[[], float] = time.monotonic,
         seed: int = 0,
+        transport: str = "udp",
     ) -> None:
         if len(drones) != len(addresses):
             raise ValueError("one address per drone")
+        if transport not in ("udp", "memory"):
+            raise ValueError(f"transport must be 'udp' or 'memory', got {transport!r}")
         self.drones = list(drones)
-        self.clock = clock
+        self.memory = transport == "memory"
+        self._manual = ManualClock() if self.memory else None
+        self.clock = self._manual.now if self._manual is not None else clock
         self.state_port = state_port
         self.video_port = video_port
         self.renderer = renderer
@@ -575,25 +593,34 @@ class TelloEmulator:
         self._client: list[str | None] = [None] * len(self.drones)
         self._pending_reply: list[tuple[str, int] | None] = [None] * len(self.drones)
         self._encoders: list[object | None] = [None] * len(self.drones)
-        for host, port in addresses:
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
-            s.bind((host, port))
-            s.setblocking(False)
-            self._socks.append(s)
+        self._hosts: list[MemoryHost] = []
+        if self.memory:
+            self._addresses = [(h, p or 18889 + k) for k, (h, p) in enumerate(addresses)]
+        else:
+            for host, port in addresses:
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
+                s.bind((host, port))
+                s.setblocking(False)
+                self._socks.append(s)
+            self._addresses = [s.getsockname() for s in self._socks]
         for d in self.drones:
             d.last_command = self.clock()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._frame_errors = 0
+        now = self.clock()
+        self._last_tick = self._next_tick = self._next_state = self._next_frame = now
 
     @property
     def addresses(self) -> list[tuple[str, int]]:
         """(host, port) each drone listens on."""
-        return [s.getsockname() for s in self._socks]
+        return list(self._addresses)
 
     def start(self) -> TelloEmulator:
-        """Start the I/O and physics threads."""
+        """Start the I/O and physics threads (UDP; in memory there are none)."""
+        if self.memory:
+            return self
         self._threads = [
             threading.Thread(target=self._io_loop, name="tello-emu-io", daemon=True),
             threading.Thread(target=self._physics_loop, name="tello-emu-physics", daemon=True),
@@ -618,7 +645,61 @@ class TelloEmulator:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
+    # -- virtual time (memory transport) ------------------------------------------
+
+    def now(self) -> float:
+        """The emulator's time, s."""
+        return self.clock()
+
+    def advance(self, t: float) -> None:
+        """Run the drones (flight model, finished motions' replies, state lines, video) up to time ``t``.
+
+        Memory transport only; physics steps at :attr:`physics_rate` whatever the calls' cuts.
+        """
+        if self._manual is None:
+            raise RuntimeError("advance() needs TelloEmulator(transport='memory')")
+        dt = 1.0 / self.physics_rate
+        while self._next_tick <= t + 1e-9:
+            self._manual.set(max(self._manual.now(), self._next_tick))
+            self._tick(self._next_tick)
+            self._next_tick += dt
+        if t > self._manual.now():
+            self._manual.set(t)
+
+    def memory_transport(
+        self, host: str = "127.0.0.1", command_port: int = 8889, state_port: int = 8890, video_port: int | None = 11111
+    ) -> MemoryHost:
+        """The host end of the memory network: a ``mission.tello_link.Transport`` at ``host`` and its ports.
+
+        The drones' datagrams to ``(host, port)`` arrive there (replies on ``command_port``, state, video);
+        to any other port they are lost, as on UDP.
+        """
+        if not self.memory:
+            raise RuntimeError("memory_transport() needs TelloEmulator(transport='memory')")
+        h = MemoryHost(self, host, command_port, state_port, video_port)
+        self._hosts.append(h)
+        return h
+
+    def _inbound(self, address: tuple[str, int], data: bytes, src: tuple[str, int]) -> None:
+        """A datagram from a memory host to ``address``: the drone there handles it now."""
+        for i, a in enumerate(self._addresses):
+            if a == address:
+                self._receive(i, data, src)
+                return
+
     # -- internals --------------------------------------------------------------
+
+    def _emit(self, i: int, data: bytes, dest: tuple[str, int]) -> None:
+        """Drone ``i`` sends one datagram from its address to ``dest``."""
+        if not self.memory:
+            try:
+                self._socks[i].sendto(data, dest)
+            except OSError:
+                pass
+            return
+        for h in self._hosts:
+            if h.command_address[0] == dest[0]:
+                h._arrive(dest[1], data, self._addresses[i])
 
     def _reply(self, i: int, text: str, dest: tuple[str, int]) -> None:
         d = self.drones[i]
@@ -630,10 +711,29 @@ class TelloEmulator:
         data = text.encode()
         if d.faults.garbage_reply and rng.random() < d.faults.garbage_reply:
             data = bytes(rng.integers(128, 256, size=6, dtype=np.uint8))  # not valid text
+        self._emit(i, data, dest)
+
+    def _receive(self, i: int, data: bytes, src: tuple[str, int]) -> None:
+        """Drone ``i`` got ``data`` from ``src``: interpret it, answer now or when its motion ends."""
+        d = self.drones[i]
+        if d.faults.silent:
+            return
         try:
-            self._socks[i].sendto(data, dest)
-        except OSError:
-            pass
+            text = data.decode("ascii")
+        except UnicodeDecodeError:
+            return
+        with self._lock:
+            if text.strip().lower() == "command":
+                self._client[i] = src[0]
+            try:
+                reply = d.handle(text, self.clock())
+            except Exception:  # an interpreter bug must not silence the drone
+                log.exception("tello %d: command %r failed", i, text)
+                reply = "error"
+            if reply is None and d.motion is not None and d.motion.command and self._pending_reply[i] is None:
+                self._pending_reply[i] = src
+        if reply is not None:
+            self._reply(i, reply, src)
 
     def _io_loop(self) -> None:
         sel = selectors.DefaultSelector()
@@ -646,68 +746,50 @@ class TelloEmulator:
                     data, src = self._socks[i].recvfrom(2048)
                 except OSError:
                     continue
-                d = self.drones[i]
-                if d.faults.silent:
-                    continue
-                try:
-                    text = data.decode("ascii")
-                except UnicodeDecodeError:
-                    continue
-                with self._lock:
-                    if text.strip().lower() == "command":
-                        self._client[i] = src[0]
-                    try:
-                        reply = d.handle(text, self.clock())
-                    except Exception:  # an interpreter bug must not silence the drone
-                        log.exception("tello %d: command %r failed", i, text)
-                        reply = "error"
-                    if reply is None and d.motion is not None and d.motion.command and self._pending_reply[i] is None:
-                        self._pending_reply[i] = src
-                if reply is not None:
-                    self._reply(i, reply, src)
+                self._receive(i, data, src)
         sel.close()
+
+    def _tick(self, now: float) -> None:
+        """One step of every drone at ``now``: motion replies, and the state lines and frames that are due."""
+        with self._lock:
+            for i, d in enumerate(self.drones):
+                for reply in d.step(now - self._last_tick, now):
+                    dest = self._pending_reply[i]
+                    self._pending_reply[i] = None
+                    if dest is not None:
+                        self._reply(i, reply, dest)
+                if d.motion is None:
+                    self._pending_reply[i] = None
+            lines = [(i, d.state_line()) for i, d in enumerate(self.drones)] if now >= self._next_state else []
+            views = (
+                [(i, d.pos.copy(), d.heading, d.downvision) for i, d in enumerate(self.drones) if d.streaming]
+                if now >= self._next_frame
+                else []
+            )
+        self._last_tick = now
+        for i, line in lines:
+            self._send_state(i, line)
+        if lines:
+            self._next_state += 1.0 / STATE_RATE
+            if self._next_state < now:
+                self._next_state = now + 1.0 / STATE_RATE
+        if now >= self._next_frame:
+            self._next_frame += 1.0 / self.fps
+            if self._next_frame < now:
+                self._next_frame = now + 1.0 / self.fps
+            for i, pos, heading, down in views:
+                try:
+                    self._send_frame(i, pos, heading, down)
+                except Exception:  # a camera fault must not stop the flight model
+                    if not self._frame_errors:
+                        log.exception("tello %d: camera frame failed (further failures counted)", i)
+                    self._frame_errors += 1
 
     def _physics_loop(self) -> None:
         dt = 1.0 / self.physics_rate
-        next_tick = self.clock()
-        last = next_tick
-        next_state = next_tick
-        next_frame = next_tick
+        next_tick = self._last_tick = self._next_state = self._next_frame = self.clock()
         while not self._stop.is_set():
-            now = self.clock()
-            with self._lock:
-                for i, d in enumerate(self.drones):
-                    for reply in d.step(now - last, now):
-                        dest = self._pending_reply[i]
-                        self._pending_reply[i] = None
-                        if dest is not None:
-                            self._reply(i, reply, dest)
-                    if d.motion is None:
-                        self._pending_reply[i] = None
-                lines = [(i, d.state_line()) for i, d in enumerate(self.drones)] if now >= next_state else []
-                views = (
-                    [(i, d.pos.copy(), d.heading, d.downvision) for i, d in enumerate(self.drones) if d.streaming]
-                    if now >= next_frame
-                    else []
-                )
-            last = now
-            for i, line in lines:
-                self._send_state(i, line)
-            if lines:
-                next_state += 1.0 / STATE_RATE
-                if next_state < now:
-                    next_state = now + 1.0 / STATE_RATE
-            if now >= next_frame:
-                next_frame += 1.0 / self.fps
-                if next_frame < now:
-                    next_frame = now + 1.0 / self.fps
-                for i, pos, heading, down in views:
-                    try:
-                        self._send_frame(i, pos, heading, down)
-                    except Exception:  # a camera fault must not stop the flight model
-                        if not self._frame_errors:
-                            log.exception("tello %d: camera frame failed (further failures counted)", i)
-                        self._frame_errors += 1
+            self._tick(self.clock())
             next_tick += dt
             pause = next_tick - self.clock()
             if pause > 0:
@@ -721,10 +803,7 @@ class TelloEmulator:
         if client is None or d.faults.silent:
             return
         port = d.state_port_override or self.state_port
-        try:
-            self._socks[i].sendto(line.encode(), (client, port))
-        except OSError:
-            pass
+        self._emit(i, line.encode(), (client, port))
 
     def _send_frame(self, i: int, pos: np.ndarray, heading: float, down: bool) -> None:
         from sim.tello_video import H264Encoder, chunks, forward_view
@@ -747,10 +826,60 @@ class TelloEmulator:
         data = enc.encode(img)  # type: ignore[attr-defined]
         port = d.video_port_override or self.video_port
         for chunk in chunks(data):
-            try:
-                self._socks[i].sendto(chunk, (client, port))
-            except OSError:
-                pass
+            self._emit(i, chunk, (client, port))
+
+
+class MemoryHost:
+    """The host end of a memory-transport :class:`TelloEmulator` (from :meth:`TelloEmulator.memory_transport`).
+
+    A ``mission.tello_link.Transport`` with no socket: :meth:`sendto` hands a datagram to the drone at
+    that address at the emulator's current time; what the drones send to this host waits here until
+    :meth:`_pump` hands it to the link (a virtual clock calls ``_deliver`` and ``_pump`` as it moves time,
+    as it does for ``tests/mission/virtual_fleet.py``'s MAVLink links).
+    """
+
+    def __init__(self, emu: TelloEmulator, host: str, command_port: int, state_port: int,
+                 video_port: int | None) -> None:
+        self._emu = emu
+        self.command_address = (host, command_port)
+        self.state_port = state_port
+        self.video_port = video_port
+        self._inbox: collections.deque[tuple[str, bytes, tuple[str, int]]] = collections.deque()
+        self._receiver: Callable[[str, bytes, tuple[str, int]], None] | None = None
+        self.lost = 0  # datagrams to a port of this host nobody listens on
+
+    def start(self, deliver: Callable[[str, bytes, tuple[str, int]], None]) -> None:
+        """Hand what arrives to ``deliver(kind, data, source)`` (at each :meth:`_pump`)."""
+        self._receiver = deliver
+
+    def sendto(self, data: bytes, address: tuple[str, int]) -> None:
+        """Host -> drone at ``address``: handled at once, at the emulator's time."""
+        self._emu._inbound(tuple(address), bytes(data), self.command_address)
+
+    def close(self) -> None:
+        """Stop receiving (idempotent)."""
+        self._receiver = None
+        if self in self._emu._hosts:
+            self._emu._hosts.remove(self)
+
+    def _arrive(self, port: int, data: bytes, src: tuple[str, int]) -> None:
+        kind = {self.command_address[1]: "reply", self.state_port: "state"}.get(port)
+        if kind is None and self.video_port is not None and port == self.video_port:
+            kind = "video"
+        if kind is None:
+            self.lost += 1
+            return
+        self._inbox.append((kind, data, src))
+
+    def _deliver(self) -> None:
+        """Host -> drones: nothing waits (:meth:`sendto` hands datagrams over at once)."""
+
+    def _pump(self) -> None:
+        """Drones -> host: hand every datagram that arrived to the link, oldest first."""
+        while self._inbox:
+            kind, data, src = self._inbox.popleft()
+            if self._receiver is not None:
+                self._receiver(kind, data, src)
 
 
 def grid_pads(bounds: tuple[float, float, float, float], nx: int = 2, ny: int = 2) -> list[Pad]:

@@ -1,11 +1,18 @@
-"""The Tello adapter's protocol layer, pose sources and keep-alive, against the emulator on loopback."""
+"""The Tello adapter's protocol layer, pose sources and keep-alive, against the emulator.
+
+Its logic flies the emulator in memory on virtual time (``virtual_tello``: no sockets, no sleeps, the SDK's
+own 15 s auto-land); what is about the transport flies it over loopback UDP in real time (replies told
+apart by source address, station mode, and one short flight with the rc stream and a capture).
+"""
 
 from __future__ import annotations
 
 import json
 import math
 import socket
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,9 +20,13 @@ import pytest
 import sim.tello as simtello
 from mission.tello import TelloVehicle, parse_address, rc_from_velocity, set_station_mode
 from mission.tello_link import TelloLink, TelloRefused, TelloTimeout, classify_reply, parse_state
-from mission.tello_pose import MissionPadPose, MocapMavlinkPose, MocapUdpJsonPose, PadLocation, pose_from_pad
+from mission.tello_pose import (MissionPadPose, MocapJsonPose, MocapMavlinkPose, MocapUdpJsonPose, PadLocation,
+                                pose_from_pad)
 from mission.vehicle import CommandDenied, Phase
 from sim.tello import EmulatedTello, Pad, TelloEmulator
+
+sys.path.insert(0, str(Path(__file__).parent))
+from virtual_tello import run_until, virtual_tellos  # noqa: E402
 
 LINE = (
     b"mid:3;x:12;y:-7;z:95;mpry:0,0,-30;pitch:1;roll:-2;yaw:45;vgx:3;vgy:-1;vgz:0;templ:63;temph:65;"
@@ -88,6 +99,41 @@ def test_repeated_pad_ids_pick_the_nearest() -> None:
     assert src.unknown_pad == 1 and src.pose("a").east == pytest.approx(2.12)
 
 
+def test_wait_on_waits_the_time_of_its_clock() -> None:
+    """A clock without blocking waits (a virtual one) is polled on its own time; the real one blocks."""
+    import threading
+
+    from mission.clock import MonotonicClock, wait_on
+
+    class Stepped:  # time moves only in sleep, as on a virtual clock, which wakes within 1e-9 s of its target
+        t, early, sleeps = 0.0, 0.0, 0
+
+        def now(self) -> float:
+            return self.t
+
+        def sleep(self, seconds: float) -> None:
+            self.sleeps += 1
+            assert self.sleeps < 10_000, "spinning on ever smaller sleeps"
+            self.t += max(0.0, seconds - self.early)
+
+    clock, cond = Stepped(), threading.Condition()
+    assert not wait_on(clock, cond, lambda: False, 0.3, poll=0.01) and clock.t == pytest.approx(0.3)
+    clock.t = 0.0
+    assert wait_on(clock, cond, lambda: clock.t >= 0.095, 5.0, poll=0.01) and clock.t == pytest.approx(0.1)
+    clock.t, clock.early, clock.sleeps = 0.0, 1e-10, 0
+    assert not wait_on(clock, cond, lambda: False, 0.05, poll=0.05) and clock.sleeps < 5
+    assert MonotonicClock.blocking_waits
+    box: list[int] = []
+
+    def put() -> None:
+        with cond:
+            box.append(1)
+            cond.notify_all()
+
+    threading.Timer(0.05, put).start()
+    assert wait_on(MonotonicClock(), cond, lambda: bool(box), 10.0)
+
+
 def test_parse_address() -> None:
     assert parse_address("tello://192.168.1.21") == ("192.168.1.21", 8889)
     assert parse_address("127.0.0.1:18889") == ("127.0.0.1", 18889)
@@ -95,7 +141,7 @@ def test_parse_address() -> None:
         parse_address("tello://:5")
 
 
-# -- on loopback --------------------------------------------------------------------------
+# -- on loopback, real UDP, real time: what is about the transport ----------------------------
 
 
 @pytest.fixture
@@ -126,34 +172,50 @@ def test_replies_and_state_told_apart_by_source_address(rig) -> None:
     assert a.stats["refused"] == 1 and link.unmatched == 0
 
 
-def test_lost_replies_are_resent_then_given_up(rig) -> None:
-    emu, drones, link, (a, _) = rig
+# -- on virtual time: the emulator in memory, no sockets, no sleeps (virtual_tello) -------------
+
+
+@pytest.fixture
+def vrig():
+    """The two drones of :func:`rig` in a memory emulator on virtual time; yields a VirtualTellos."""
+    drones = [
+        EmulatedTello(east=0.3, north=0.3, battery=87.5, index=0, pads=[Pad(1, 0.3, 0.3)]),
+        EmulatedTello(east=1.0, north=0.3, battery=55.5, index=1, pads=[Pad(1, 0.3, 0.3)]),
+    ]
+    with virtual_tellos(drones, renderer=None) as r:
+        yield r
+
+
+def test_lost_replies_are_resent_then_given_up(vrig) -> None:
+    drones, (a, _) = vrig.drones, vrig.channels
     a.send("command")
     drones[0].faults.drop_reply = 1.0 - 1e-9
     n = len(drones[0].commands)
+    t0 = vrig.clock.now()
     with pytest.raises(TelloTimeout):
         a.send("battery?", timeout=0.2, retries=2)
     assert len(drones[0].commands) - n == 3 and a.stats["timeouts"] == 3
+    assert vrig.clock.now() - t0 == pytest.approx(0.6, abs=0.02)  # each attempt waited its timeout
 
 
-def test_garbled_replies_are_retried(rig) -> None:
-    emu, drones, link, (a, _) = rig
+def test_garbled_replies_are_retried(vrig) -> None:
+    drones, (a, _) = vrig.drones, vrig.channels
     a.send("command")
     drones[0].faults.garbage_reply = 0.5
     replies = [a.send("battery?", timeout=0.3, retries=6) for _ in range(10)]
     assert replies == ["87"] * 10 and a.stats["bad_replies"] > 0
 
 
-def _vehicle(chan, drones, **kw) -> TelloVehicle:
+def _vehicle(chan, drones, clock, **kw) -> TelloVehicle:
     pose = MissionPadPose([PadLocation(1, 0.3, 0.3), PadLocation(2, 1.0, 0.3)], start={chan.name: (0.3, 0.3)})
-    return TelloVehicle(chan, pose, start=(drones[0].east, drones[0].north), **kw)
+    return TelloVehicle(chan, pose, start=(drones[0].east, drones[0].north), clock=clock, **kw)
 
 
-@pytest.mark.slow
-def test_keepalive_holds_a_hovering_drone_past_the_auto_land(rig, monkeypatch) -> None:
-    monkeypatch.setattr(simtello, "AUTO_LAND_AFTER", 1.5)  # the SDK's 15 s, shortened for the test
-    emu, drones, link, (a, b) = rig
-    v = _vehicle(a, drones, keepalive_s=0.4)
+def test_keepalive_holds_a_hovering_drone_past_the_auto_land(vrig) -> None:
+    """The SDK's own figures: a 15 s auto-land, the adapter's 5 s keep-alive."""
+    drones, (a, b), clock = vrig.drones, vrig.channels, vrig.clock
+    assert simtello.AUTO_LAND_AFTER == 15.0
+    v = _vehicle(a, drones, clock)
     try:
         v.connect(5)
         v.arm(2)
@@ -162,9 +224,10 @@ def test_keepalive_holds_a_hovering_drone_past_the_auto_land(rig, monkeypatch) -
         # the other drone, with nobody keeping it alive, lands by itself
         b.send("command")
         b.send("takeoff", timeout=10, retries=0)
-        time.sleep(4.0)
+        clock.sleep(20.0)
         assert drones[1].auto_landings == 1 and not drones[1].flying
-        assert drones[0].flying and drones[0].auto_landings == 0 and v.keepalives >= 5
+        assert drones[0].flying and drones[0].auto_landings == 0 and v.keepalives >= 3
+        assert drones[0].commands[-1] == "rc 0 0 0 0"  # what held it: the keep-alive, not a read
         assert v.state().position_valid and v.state().connected
         v.land(10)
         assert drones[0].landings == 1 and v.state().landed
@@ -172,10 +235,9 @@ def test_keepalive_holds_a_hovering_drone_past_the_auto_land(rig, monkeypatch) -
         v.close()
 
 
-@pytest.mark.slow
-def test_velocity_control_streams_rotated_rc(rig) -> None:
-    emu, drones, link, (a, _) = rig
-    v = _vehicle(a, drones)
+def test_velocity_control_streams_rotated_rc(vrig) -> None:
+    drones, (a, _), clock = vrig.drones, vrig.channels, vrig.clock
+    v = _vehicle(a, drones, clock)
     try:
         v.connect(5)
         v.arm(2)
@@ -185,10 +247,12 @@ def test_velocity_control_streams_rotated_rc(rig) -> None:
         assert v.state().altitude == pytest.approx(1.0, abs=0.06)
         v.start_velocity_control(1)
         v.set_velocity(np.array([0.3, 0.0]))  # east
-        time.sleep(1.5)
+        sent = v.rc_sent
+        clock.sleep(1.5)
         s = v.state()
         assert s.phase == Phase.VELOCITY and s.velocity[0] == pytest.approx(0.3, abs=0.1)
         assert drones[0].rc == (30, 0, 0, 0)  # facing north: east is stick right
+        assert v.rc_sent - sent == pytest.approx(1.5 * v.stream_rate_hz, abs=2)  # streamed at its rate
         v.hold(2)
         assert drones[0].rc == (0, 0, 0, 0)
         assert drones[0].pos[0] > 0.6
@@ -198,41 +262,39 @@ def test_velocity_control_streams_rotated_rc(rig) -> None:
         v.close()
 
 
-@pytest.mark.slow
-def test_a_silent_drone_is_not_kept_alive(rig, monkeypatch) -> None:
-    monkeypatch.setattr(simtello, "AUTO_LAND_AFTER", 1.5)
-    emu, drones, link, (a, _) = rig
-    v = _vehicle(a, drones, keepalive_s=0.4, lost_link_s=1.0)
+def test_a_silent_drone_is_not_kept_alive(vrig) -> None:
+    drones, (a, _), clock = vrig.drones, vrig.channels, vrig.clock
+    v = _vehicle(a, drones, clock)
     try:
         v.connect(5)
         v.arm(2)
         v.takeoff(0.8, 15)
         v.start_velocity_control(1)
         drones[0].faults.silent = True  # it hears nothing and says nothing
-        time.sleep(1.6)
-        s = v.state()
-        assert not s.connected and s.mode == "lost"
-        deadline = time.monotonic() + 6
-        while drones[0].flying and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert not drones[0].flying and drones[0].auto_landings == 1
+        silent_at = clock.now()
+        assert run_until(clock, lambda: v.state().mode == "lost", 5.0)
+        assert clock.now() - silent_at == pytest.approx(v.lost_link_s, abs=0.2)
+        assert not v.state().connected
+        rc, keepalives = v.rc_sent, v.keepalives
+        # its own 15 s auto-land takes it down; nothing of ours is sent to keep it up meanwhile
+        assert run_until(clock, lambda: not drones[0].flying, 20.0)
+        assert drones[0].auto_landings == 1
+        assert (v.rc_sent, v.keepalives) == (rc, keepalives)
     finally:
         v.close()
 
 
-@pytest.mark.slow
-def test_one_way_link_lands_on_the_blind_land(rig) -> None:
-    emu, drones, link, (a, _) = rig
-    v = _vehicle(a, drones, lost_link_s=1.0)
+def test_one_way_link_lands_on_the_blind_land(vrig) -> None:
+    drones, (a, _), clock = vrig.drones, vrig.channels, vrig.clock
+    v = _vehicle(a, drones, clock)
     try:
         v.connect(5)
         v.arm(2)
         v.takeoff(0.8, 15)
         drones[0].state_port_override = 9  # its state goes nowhere: we cannot hear it, it still hears us
-        deadline = time.monotonic() + 6
-        while drones[0].flying and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert not drones[0].flying and drones[0].landings == 1 and "land" in drones[0].commands[-3:]
+        assert run_until(clock, lambda: not drones[0].flying, 8.0)
+        assert drones[0].landings == 1 and drones[0].auto_landings == 0 and "land" in drones[0].commands[-3:]
+        assert vrig.host.lost > 0  # the state lines really went astray
     finally:
         v.close()
 
@@ -300,7 +362,10 @@ def test_mocap_mavlink_pose() -> None:
 
 
 @pytest.mark.slow
-def test_capture_saves_the_video_frame_at_its_pose(tmp_path) -> None:
+def test_a_short_flight_on_udp_in_real_time(tmp_path) -> None:
+    """The one flight of the adapter on real sockets and real time: state and video redirected with
+    ``port``, the rc stream's timing, a capture from the H.264 stream over UDP at its pose."""
+    from mission.fleet import Fleet
     from sim.tello_video import FloorRenderer
 
     pads = [Pad(1, 0.5, 0.5)]
@@ -316,9 +381,15 @@ def test_capture_saves_the_video_frame_at_its_pose(tmp_path) -> None:
         v.connect(5)  # redirects state and video to the link's free ports with `port`
         assert drone.downvision and drone.streaming and drone.state_port_override == link.state_port
         v.arm(2)
-        v.takeoff(1.0, 15)
+        v.takeoff(0.8, 15)  # the take-off height: no `up` to wait for
+        v.start_velocity_control(1)
+        v.set_velocity(np.array([0.2, 0.0]))
+        time.sleep(1.0)
+        assert drone.rc == (20, 0, 0, 0) and drone.vel[0] > 0.1
+        gap = Fleet._stream_gap(v)
+        assert gap is not None and gap < 0.2  # the 20 Hz stream did not pause (was the fly CLI test's check)
         v.hold(2)
-        time.sleep(0.5)
+        time.sleep(1.0)
         v.trigger_capture()
         deadline = time.monotonic() + 5
         while not v.captures() and time.monotonic() < deadline:
@@ -402,28 +473,25 @@ def test_tello_options_are_validated_naming_the_field() -> None:
             validate_tello_options(opts)
 
 
-@pytest.mark.slow
-def test_mocap_json_drives_a_drone_facing_east(rig) -> None:
+def test_mocap_json_drives_a_drone_facing_east(vrig) -> None:
     """Pose and heading from a mocap feed (the paper's Vicon set-up): rc is rotated by the mocap heading."""
     import threading
 
-    emu, drones, link, (a, _) = rig
+    drones, (a, _), clock = vrig.drones, vrig.channels, vrig.clock
     d = drones[0]
     d.heading = d.boot_heading = 0.0  # facing east: north is stick left
-    src = MocapUdpJsonPose("127.0.0.1", 0)
+    src = MocapJsonPose(clock=clock.now)  # the JSON datagrams of MocapUdpJsonPose, without its socket
     stop = threading.Event()
 
-    def feed() -> None:  # the mocap system: the emulator's truth at 100 Hz
-        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    def feed() -> None:  # the mocap system: the emulator's truth at 100 Hz of virtual time
         while not stop.is_set():
             body = {"name": "t0", "x": float(d.pos[0]), "y": float(d.pos[1]), "z": float(d.pos[2]), "yaw": d.heading}
-            s.sendto(json.dumps(body).encode(), src.address)
-            time.sleep(0.01)
-        s.close()
+            src.feed(json.dumps(body).encode())
+            clock.sleep(0.01)
 
     th = threading.Thread(target=feed, daemon=True)
     th.start()
-    v = TelloVehicle(a, src, start=(0.3, 0.3), heading=math.pi / 2)  # a wrong power-on guess: mocap overrides it
+    v = TelloVehicle(a, src, start=(0.3, 0.3), heading=math.pi / 2, clock=clock)  # a wrong power-on guess
     try:
         v.connect(5)
         assert drones[0].mon is False  # no pads needed
@@ -431,9 +499,9 @@ def test_mocap_json_drives_a_drone_facing_east(rig) -> None:
         v.takeoff(1.0, 15)
         v.start_velocity_control(1)
         v.set_velocity(np.array([0.0, 0.4]))  # north
-        time.sleep(1.0)
+        clock.sleep(1.0)
         assert d.rc == (-40, 0, 0, 0)
-        time.sleep(0.5)
+        clock.sleep(0.5)
         assert d.vel[1] == pytest.approx(0.4, abs=0.05) and abs(d.vel[0]) < 0.05
         v.hold(2)
         assert np.allclose(v.state().position, d.pos[:2], atol=0.02)

@@ -1,7 +1,9 @@
 """`covphoto fly --backend tello` end to end: the console script flies three emulated Tellos.
 
 The one whole Tello mission of the default run (the Fleet, the Tello adapter, pads, video captures);
-``test_tello_mission.py`` flies the faults.
+``test_tello_mission.py`` flies the faults.  The command's own code runs in this process on virtual time
+(``virtual_tello.virtual_tello_fly``: the emulator in memory, no sockets, no sleeps); the adapter on real
+UDP in real time is ``test_tello.py::test_a_short_flight_on_udp_in_real_time``.
 
 The mission file is the one ``covphoto sim-tello --mission-out`` writes (its
 ``[tello]`` table validated by :func:`mission.tello.validate_tello_options`);
@@ -12,33 +14,43 @@ from __future__ import annotations
 
 import json
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from covphoto import Coverage, GaussianMixture, Region
 from covphoto.cli import main
-from sim.tello import EmulatedTello, TelloEmulator, grid_pads
+from sim.tello import EmulatedTello, grid_pads
 from sim.tello_cli import mission_toml
 from sim.tello_video import FloorRenderer
+
+sys.path.insert(0, str(Path(__file__).parent))
+from virtual_tello import memory_emulator, virtual_tello_fly  # noqa: E402
 
 BOUNDS = (0.0, 0.0, 1.5, 1.5)
 STARTS = [(0.3, 0.3), (1.2, 0.3), (0.75, 1.2)]
 
 
-@pytest.mark.slow
-def test_covphoto_fly_backend_tello(tmp_path, capsys) -> None:
+def test_covphoto_fly_backend_tello(tmp_path, capsys, monkeypatch) -> None:
     pads = grid_pads(BOUNDS)
     drones = [EmulatedTello(east=e, north=n, pads=pads, index=k) for k, (e, n) in enumerate(STARTS)]
     renderer = FloorRenderer(BOUNDS, pads=[(p.id, p.east, p.north, p.heading) for p in pads])
-    with TelloEmulator(drones, [("127.0.0.1", 0)] * 3, state_port=9, video_port=9, renderer=renderer, fps=5) as emu:
+    # state and video go to ports 9 until the adapter redirects them (`port`) to its own
+    emu, clock = memory_emulator(drones, state_port=9, video_port=9, renderer=renderer, fps=5)
+    seen = virtual_tello_fly(monkeypatch, emu, clock)
+    try:
         text = mission_toml(BOUNDS, emu.addresses, STARTS, pads, state_port=0, video_port=0)
         text = text.replace("radius = 0.5", 'radius = 0.5\ncontroller = "paper"')
         text = text.replace("[tello]", f'[tello]\ncapture_dir = "{(tmp_path / "photos").as_posix()}"')
         path = tmp_path / "mission.toml"
         path.write_text(text + "\n[convergence]\ntimeout_s = 40\n")
         status = main(["fly", str(path), "--backend", "tello", "--json"])
+    finally:
+        emu.stop()
     out = json.loads(capsys.readouterr().out)
+    assert all(d.state_port_override == seen["host"].state_port for d in drones)  # redirected with `port`
     assert status == 0 and out["converged"] and out["reason"] == "converged" and out["mission"]["backend"] == "tello"
     assert all(v["step"] == "done" and v["landed"] for v in out["vehicles"].values())
     # every drone landed on its own land command: no auto-land, no emergency
@@ -64,5 +76,6 @@ def test_covphoto_fly_backend_tello(tmp_path, capsys) -> None:
     # the adapter's pad-derived positions agree with where the emulator really left the drones (cm pads)
     for k, dr in enumerate(drones):
         assert np.allclose(final[k], dr.pos[:2], atol=0.03), (k, final[k], dr.pos)
-    # the rc stream never paused long while flying (20 Hz target)
-    assert out["max_stream_gap_s"] is not None and out["max_stream_gap_s"] < 0.2
+    # the rc stream never paused while flying, captures included (20 Hz: 0.05 s apart on virtual time; its
+    # real-time timing is test_tello.py::test_a_short_flight_on_udp_in_real_time's)
+    assert out["max_stream_gap_s"] is not None and out["max_stream_gap_s"] < 0.1

@@ -5,27 +5,32 @@ script in ``test_tello_fly_cli.py``.
 
 The fleet loop (``mission.fleet.Fleet``) and the Tello backend hook
 (``mission.tello.open_tello_vehicles``) are the code ``covphoto fly --backend
-tello`` runs; the drones are ``sim.tello`` emulators on loopback, positions come
-from the mission pads in their state streams, photos from their H.264 video.
+tello`` runs; the drones are ``sim.tello`` emulators in memory on virtual time
+(``virtual_tello``: no sockets, no sleeps, the SDK's own 15 s auto-land), positions
+come from the mission pads in their state streams.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import time
+import sys
+from pathlib import Path
 
 import numpy as np
-import pytest
 
 from covphoto import Region
-from mission.clock import MonotonicClock
 from mission.config import VehicleConfig, build_coverage, default_mission
 from mission.fleet import Fleet
+import mission.tello
 from mission.tello import open_tello_vehicles
 import sim.tello as simtello
 from sim.tello import EmulatedTello, Faults, TelloEmulator, grid_pads
 from sim.tello_video import FloorRenderer
+
+sys.path.insert(0, str(Path(__file__).parent))
+from virtual_fleet import VirtualClock, warm_kernels  # noqa: E402
+from virtual_tello import memory_host, run_until  # noqa: E402
 
 BOUNDS = (0.0, 0.0, 1.5, 1.5)
 STARTS = [(0.3, 0.3), (1.2, 0.3), (0.75, 1.2)]
@@ -59,39 +64,41 @@ def _emulator(faults=None, camera=True):
     ]
     renderer = FloorRenderer(BOUNDS, pads=[(p.id, p.east, p.north, p.heading) for p in pads]) if camera else None
     # state/video ports are given by the adapter with `port` (its sockets are on free ports)
-    emu = TelloEmulator(drones, [("127.0.0.1", 0)] * 3, state_port=9, video_port=9, renderer=renderer, fps=5, seed=1)
+    emu = TelloEmulator(drones, [("127.0.0.1", 0)] * 3, state_port=9, video_port=9, renderer=renderer, fps=5, seed=1,
+                        transport="memory")
     return emu, drones, pads
 
 
-@pytest.mark.slow
 def test_bad_and_lost_replies_and_a_drone_that_stops_answering(tmp_path, monkeypatch) -> None:
-    # the SDK's 15 s auto-land, shortened (still well beyond the adapter's 5 s keepalive) to wait less for it
-    monkeypatch.setattr(simtello, "AUTO_LAND_AFTER", 8.0)
+    # on virtual time (virtual_tello): the SDK's own 15 s auto-land and the adapter's own reply waits
+    assert simtello.AUTO_LAND_AFTER == 15.0 and mission.tello.TAKEOFF_REPLY_S == 10.0
     # every drone loses a fifth of its replies and garbles a tenth; tello3 goes silent mid-flight
     faults = {k: Faults(drop_reply=0.2, garbage_reply=0.1) for k in range(3)}
     emu, drones, pads = _emulator(faults, camera=False)
+    clock = VirtualClock(emu)  # the clock of every part: virtual time, stepping the memory emulator
     silenced_at: list[float] = []
 
     def on_cycle(info: dict) -> None:
         if info["t"] >= 2.0 and not silenced_at:
             drones[2].faults.silent = True
-            silenced_at.append(time.monotonic())
+            silenced_at.append(clock.now())
 
-    with emu:
-        cfg = _mission(emu, pads, tmp_path, timeout=30.0)
-        cfg = dataclasses.replace(cfg, extra={"tello": {**cfg.extra["tello"], "camera": False}})
-        clock = MonotonicClock()
-        vehicles, close = open_tello_vehicles(cfg, clock)
-        try:
-            result = Fleet(vehicles, cfg, build_coverage(cfg), clock=clock, on_cycle=on_cycle).run()
-            out = result.to_dict()
-            # the silent drone was dropped; nobody kept it in the air: its own auto-land takes it down
-            deadline = time.monotonic() + 25.0
-            while drones[2].flying and time.monotonic() < deadline:
-                time.sleep(0.2)
-            stats = [v.channel.stats for v in vehicles]
-        finally:
-            close()
+    cfg = _mission(emu, pads, tmp_path, timeout=30.0)
+    cfg = dataclasses.replace(cfg, extra={"tello": {**cfg.extra["tello"], "camera": False}})
+    host = memory_host(emu, clock, state_port=18890, video_port=None)
+    coverage = build_coverage(cfg)
+    warm_kernels(cfg, coverage, np.array(STARTS))
+    vehicles, close = open_tello_vehicles(cfg, clock, transport=host)
+    try:
+        # offload=False: a coverage child process would compute on real time beside the virtual loop
+        result = Fleet(vehicles, cfg, coverage, clock=clock, on_cycle=on_cycle, offload=False).run()
+        out = result.to_dict()
+        # the silent drone was dropped; nobody kept it in the air: its own auto-land takes it down
+        assert run_until(clock, lambda: not drones[2].flying, 25.0)
+        stats = [v.channel.stats for v in vehicles]
+    finally:
+        close()
+        emu.stop()
     assert silenced_at, "the fault was never injected"
     v = out["vehicles"]
     assert v["tello3"]["step"] == "dropped"

@@ -192,24 +192,27 @@ def test_emergency_stops_the_motors() -> None:
 
 
 def test_a_failing_camera_does_not_stop_the_flight_model() -> None:
-    from mission.tello_link import TelloLink
+    # the emulator in memory, stepped by hand: what it sends arrives at its memory host
     from sim.tello import TelloEmulator
 
     def broken(east: float, north: float, alt: float, heading: float) -> np.ndarray:
         raise ValueError("no view")
 
-    link = TelloLink("127.0.0.1", 0, 0, 0)
     d = EmulatedTello()
-    with TelloEmulator(
-        [d], [("127.0.0.1", 0)], state_port=link.state_port, video_port=link.video_port, renderer=broken, fps=10
-    ) as emu:
-        ch = link.add("t", emu.addresses[0])
-        for cmd in ("command", "downvision 1", "streamon"):
-            assert ch.send(cmd) == "ok"
-        assert ch.send("takeoff", timeout=10, retries=0) == "ok"
-        n = ch.stats["states"]
-        import time
-
-        time.sleep(0.5)
-        assert ch.stats["states"] >= n + 3 and emu._frame_errors > 0
-    link.close()
+    emu = TelloEmulator([d], [("127.0.0.1", 0)], renderer=broken, fps=10, transport="memory")
+    host = emu.memory_transport()
+    got: list[tuple[str, bytes]] = []
+    host.start(lambda kind, data, src: got.append((kind, data)))
+    for cmd in ("command", "downvision 1", "streamon", "takeoff"):
+        host.sendto(cmd.encode(), emu.addresses[0])
+    t = 0.0
+    while t < 3.0:  # the climb, then hovering with the camera on
+        t += 0.01
+        emu.advance(t)
+        host._pump()
+    replies = [data for kind, data in got if kind == "reply"]
+    states = [data for kind, data in got if kind == "state"]
+    assert replies == [b"ok"] * 4  # takeoff answered when the climb was done
+    assert len(states) >= 28 and emu._frame_errors > 20  # 10 Hz state and every frame failing, throughout
+    assert not any(kind == "video" for kind, _ in got)
+    assert parse_state(states[-1]).h == 80

@@ -68,9 +68,13 @@ def test_sim_tello_serves_drones_and_stops_on_sigint(tmp_path) -> None:
         link.close()
 
 
-def test_sim_tello_rejects_bad_input() -> None:
+def test_sim_tello_rejects_bad_input(capsys) -> None:
+    # the console script's own main, in this process (the process itself is the SIGINT test's): its exit
+    # status and stderr are the process's
+    from covphoto.cli import main
+
     for argv in (["--drones", "0"], ["--region", "0,0,1"], ["--pads", "2by2"], ["--drop-reply", "1.5"], ["--density", "phi9"]):
-        p = subprocess.run(CMD + argv + ["--duration", "0"], capture_output=True, text=True, timeout=30)
-        assert p.returncode == 2, argv
-        lines = p.stderr.strip().splitlines()
-        assert len(lines) == 1 and lines[0].startswith("covphoto sim-tello: error:"), p.stderr
+        assert main(["sim-tello", *argv, "--duration", "0"]) == 2, argv
+        err = capsys.readouterr().err
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("covphoto sim-tello: error:"), err
