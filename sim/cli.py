@@ -237,27 +237,52 @@ def image_folder(runs_dir: str, command: str = "sim") -> str:
     return os.path.abspath(path)
 
 
-def fleet_options(args: argparse.Namespace) -> dict[str, Any]:
-    """The :class:`sim.SimFleet` keyword arguments of parsed ``sim`` options (InputError on bad input)."""
-    from sim import px4
-    from sim.fleet import Faults
+def parse_params(items: list[str], flag: str = "--param") -> dict[str, float]:
+    """PX4 parameter overrides from ``NAME=VALUE`` items, checked against PX4's names and ranges.
 
-    _check_ranges(args)
-    n = args.vehicles
-    home = _read_home(args.home)
+    Parameters
+    ----------
+    items : list of str
+        ``NAME=VALUE`` strings, as given to ``flag``.
+    flag : str
+        The option they came from, named in the error.
+
+    Returns
+    -------
+    dict
+        Parameter name to value.
+
+    Raises
+    ------
+    InputError
+        On an item that is not ``NAME=VALUE``, an unknown name or a value out of PX4's range.
+    """
+    from sim import px4
+
     params: dict[str, float] = {}
-    for item in args.param:
+    for item in items:
         name, sep, value = item.partition("=")
         try:
             params[name.strip()] = float(value)
         except ValueError:
             sep = ""
         if not sep:
-            raise InputError(f"--param {item!r}: expected NAME=VALUE")
+            raise InputError(f"{flag} {item!r}: expected NAME=VALUE")
     try:
         px4.check_params(params)
     except ValueError as exc:
-        raise InputError(f"--param: {exc}") from None
+        raise InputError(f"{flag}: {exc}") from None
+    return params
+
+
+def fleet_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The :class:`sim.SimFleet` keyword arguments of parsed ``sim`` options (InputError on bad input)."""
+    from sim.fleet import Faults
+
+    _check_ranges(args)
+    n = args.vehicles
+    home = _read_home(args.home)
+    params = parse_params(args.param)
     if not 0.0 <= args.loss <= 1.0:
         raise InputError("--loss must be in [0, 1]")
     targets = args.fault_vehicle if args.fault_vehicle else range(n)

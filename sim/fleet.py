@@ -55,6 +55,19 @@ T = TypeVar("T")
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)
 
 
+#: How much nicer than the rest of the process the camera thread runs (Linux: threads have their own nice).
+CAMERA_NICE = 10
+
+
+def lower_thread_priority(by: int = CAMERA_NICE) -> None:
+    """Lower the calling thread's scheduling priority by ``by`` nice steps (Linux; elsewhere nothing)."""
+    tid = getattr(threading, "get_native_id", lambda: 0)()
+    try:
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + by))
+    except (AttributeError, OSError):  # no per-thread nice here: render at the process's priority
+        pass
+
+
 @dataclass
 class Faults:
     """Faults scripted for one vehicle; times are seconds after ``start()``.
@@ -455,7 +468,11 @@ class SimFleet:
             return self
         self._wake_r, self._wake_w = socket.socketpair()
         self._wake_r.setblocking(False)
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-camera")
+        # the cameras render below the vehicles' priority: a real camera renders on its own computer, and an
+        # 800 px render (0.3 s of a core) per image, at a learning flight's cadence, starved the emulator's
+        # loop and the fleet beside it (21 % of control cycles late, stalls of 1 s, on 2 loaded cores)
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-camera",
+                                            initializer=lower_thread_priority)
         self._thread = threading.Thread(target=self._run, name="sim-fleet", daemon=True)
         self._thread.start()
         return self

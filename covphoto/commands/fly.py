@@ -34,9 +34,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
                      help="what the cameras image: the synthetic world of the mission's density (default), of "
                           "another density, or 'placeholder', a cheap gradient for runs that never look at pixels")
     cam.add_argument("--world-seed", type=int, default=0, help="seed of the synthetic world (default 0)")
+    cam.add_argument("--start-seed", type=int, default=0,
+                     help="seed of the simulated vehicles' start positions (default 0)")
     cam.add_argument("--image-size", type=int, default=800, help="image width and height, px (default 800)")
     cam.add_argument("--image-dir", metavar="DIR",
                      help="where the cameras write (default RUNS_DIR/fly-<UTC time>-images)")
+    sim = parser.add_argument_group("simulated vehicles (with --sim)")
+    sim.add_argument("--sim-param", action="append", default=[], metavar="NAME=VALUE",
+                     help="PX4 parameter of every simulated vehicle, repeatable, as `covphoto sim --param` "
+                          "(e.g. MPC_TKO_SPEED=3 for a quicker take-off)")
 
 
 def image_folder(runs_dir: str | Path, now: _dt.datetime | None = None) -> Path:
@@ -88,10 +94,10 @@ def _renderer(world: str, cfg: Any, size: int, seed: int) -> Any:
 
 @contextlib.contextmanager
 def simulated_fleet(n: int, cfg: Any, world: str = MISSION_WORLD, world_seed: int = 0, image_size: int = 800,
-                    **sim_kw: Any) -> Iterator[tuple[Any, Any]]:
+                    start_seed: int = 0, **sim_kw: Any) -> Iterator[tuple[Any, Any]]:
     """Start ``n`` simulated PX4 vehicles and point the mission config ``cfg`` at them.
 
-    The vehicles start on the ground at seeded random positions inside Q
+    The vehicles start on the ground at random positions inside Q drawn with ``start_seed``
     (:func:`mission.fly.sim_layout`); the region frame's origin is the simulator's home.
     Each carries the camera ``world`` names (:func:`sim.camera.camera_renderer`): by
     default the paper's nadir pinhole (``image_size`` px, FOV radius ``cfg.radius`` at
@@ -106,7 +112,7 @@ def simulated_fleet(n: int, cfg: Any, world: str = MISSION_WORLD, world_seed: in
         raise InputError("--sim needs at least 2 vehicles")
     if image_size < 16:
         raise InputError(f"--image-size must be >= 16 pixels, got {image_size}")
-    sim_kw.setdefault("layout", _fly.sim_layout(cfg, n))
+    sim_kw.setdefault("layout", _fly.sim_layout(cfg, n, seed=start_seed))
     sim_kw.setdefault("gcs_port", False)
     if "renderer" not in sim_kw:
         sim_kw["renderer"] = _renderer(world, cfg, image_size, world_seed)
@@ -118,8 +124,14 @@ def simulated_fleet(n: int, cfg: Any, world: str = MISSION_WORLD, world_seed: in
 
 def run(args: argparse.Namespace) -> int:
     if args.sim is None:
+        if args.sim_param:
+            raise InputError("--sim-param needs --sim")
         return _fly.run(args, simulator=simulated_fleet)
+    from sim.cli import parse_params
+
+    params = parse_params(args.sim_param, "--sim-param")  # refused before anything starts
     image_dir = (Path(args.image_dir) if args.image_dir else image_folder(args.runs_dir)).absolute()
     simulator = functools.partial(simulated_fleet, world=args.world, world_seed=args.world_seed,
-                                  image_size=args.image_size, image_dir=str(image_dir))
+                                  image_size=args.image_size, start_seed=args.start_seed, image_dir=str(image_dir),
+                                  params=params)
     return _fly.run(args, simulator=simulator)  # its summary names the image folder and the recording

@@ -82,3 +82,17 @@ def test_images_go_under_the_runs_folder_by_default(tmp_path):
     assert not d.exists()  # made by the first image, so an idle run leaves nothing behind
     own = fleet_options(parse("-n", "2", "--world", "placeholder", "--image-dir", str(tmp_path / "shots")))
     assert own["image_dir"] == str(tmp_path / "shots")
+
+
+def test_cameras_render_below_the_vehicles_priority():
+    """A real camera renders on its own computer: the emulator's renders (0.3 s of a core per 800 px image, at a
+    learning flight's cadence) must not take the CPU from its vehicles and the fleet beside them."""
+    import os
+    import threading
+
+    import sim
+
+    with sim.SimFleet(2, gcs_port=False) as fleet:
+        own = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+        camera = fleet._executor.submit(lambda: os.getpriority(os.PRIO_PROCESS, threading.get_native_id())).result()
+    assert camera == min(19, own + sim.fleet.CAMERA_NICE)

@@ -16,18 +16,16 @@ from pymavlink.dialects.v20 import common as ml
 from covphoto.cli import main
 
 
-def covphoto(*args: str, timeout: float = 30.0) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "covphoto.cli", *args], capture_output=True, text=True,
-                          timeout=timeout)
-
-
-def test_json_endpoints_then_exits_after_duration(tmp_path):
+def test_json_endpoints_then_exits_after_duration(tmp_path, capsys):
+    # the console script's main in this process (the process itself, its signals and exit, is
+    # test_sigterm_and_sighup_stop_cleanly_with_the_recording_closed's)
     layout = tmp_path / "layout.txt"
     layout.write_text("# east north\n0 0\n5.5 1\n")
-    r = covphoto("sim", "--vehicles", "2", "--free-ports", "--duration", "0.5", "--layout", str(layout), "--json",
-                 "--no-rrd")
-    assert r.returncode == 0, r.stderr
-    out = json.loads(r.stdout)
+    rc = main(["sim", "--vehicles", "2", "--free-ports", "--duration", "0.5", "--layout", str(layout), "--json",
+               "--no-rrd"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    out = json.loads(captured.out)
     vs = out["vehicles"]
     assert [v["sysid"] for v in vs] == [1, 2] and vs[1]["start"] == [5.5, 1.0]
     assert vs[0]["mavsdk_url"].startswith("udpin://0.0.0.0:")
@@ -86,12 +84,15 @@ def test_fleet_options_carry_the_fidelity_switches_and_ideal_turns_them_all_off(
     assert kw["camera"] == [False, False]
 
 
-def test_help_documents_the_options():
-    r = covphoto("sim", "--help")
+def test_help_documents_the_options(capsys):
+    with pytest.raises(SystemExit) as exit_:  # argparse's --help, through the console script's main
+        main(["sim", "--help"])
+    assert exit_.value.code == 0
+    out = capsys.readouterr().out
     for opt in ("--vehicles", "--layout", "--seed", "--home", "--signing-key-file", "--speed-limit", "--loss",
                 "--latency", "--cut-at", "--die-at", "--battery-drain", "--camera", "--dynamics", "--estimate",
                 "--ready-after", "--home-jitter", "--auto-modes", "--land-detect", "--ideal", "--record-rate"):
-        assert opt in r.stdout
+        assert opt in out
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
@@ -120,10 +121,9 @@ def test_sigterm_and_sighup_stop_cleanly_with_the_recording_closed(tmp_path, sig
 
 def test_an_idle_fleet_adds_almost_nothing_to_its_recording(tmp_path):
     sizes = []
-    for seconds in ("0.5", "3"):
+    for seconds in ("0.5", "3"):  # the console script's main in this process: two interpreter starts saved
         rrd = tmp_path / f"idle{seconds}.rrd"
-        r = covphoto("sim", "-n", "9", "--free-ports", "--duration", seconds, "--save", str(rrd))
-        assert r.returncode == 0, r.stderr
+        assert main(["sim", "-n", "9", "--free-ports", "--duration", seconds, "--save", str(rrd)]) == 0
         sizes.append(rrd.stat().st_size)
     # 2.5 more seconds of nine vehicles on the ground: once 170 kB (5 Hz states, sent every second)
     assert sizes[1] - sizes[0] < 30_000, sizes
