@@ -1,7 +1,8 @@
 """Suite-wide settings and fixtures.
 
 - Recordings that commands write by default go to a temporary folder, not the checkout.
-- ``px4_sitl``: real PX4 SITL instances (``tests/px4sitl.py``), skipped with the reason where PX4 is absent.
+- ``px4_sitl``: real PX4 SITL instances (``tests/px4sitl.py``), skipped with the reason where PX4 is absent;
+  the tests that use them (and the six-agent flights) share one pytest-xdist worker.
 """
 
 import os
@@ -12,6 +13,16 @@ import pytest
 from px4sitl import Px4Sitl, px4_dir, skip_reason
 
 os.environ.setdefault("COVPHOTO_RUNS_DIR", tempfile.mkdtemp(prefix="covphoto-test-runs-"))
+
+
+def pytest_collection_modifyitems(config, items):
+    """The PX4 SITL tests and the six-agent flights run one after another on one pytest-xdist worker
+    (``--dist loadgroup``): PX4 locks its instance numbers machine-wide, and each of these flies a fleet of
+    real processes in real time, so two at once would fight for the instances and the cores."""
+    for item in items:
+        if (item.get_closest_marker("px4") is not None or item.get_closest_marker("agents6") is not None
+                or "px4_sitl" in getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.xdist_group("fleets"))
 
 
 @pytest.fixture

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import gc
 import sys
 import threading
 import time
@@ -41,6 +42,15 @@ from mission.config import MissionConfig, build_coverage
 from mission.vehicle import GeoPoint
 
 _EPS = 1e-9
+
+
+def _starting(frame: Any) -> bool:
+    """Is this frame inside ``threading.Thread.start`` (waiting for the new thread to run)?"""
+    while frame is not None and frame.f_code.co_filename.endswith("threading.py"):
+        if frame.f_code.co_name == "start":
+            return True
+        frame = frame.f_back
+    return False
 
 
 class VirtualClock:
@@ -104,7 +114,16 @@ class VirtualClock:
 
     def _someone_computing(self) -> bool:
         """Is a thread that sleeps on this clock running now (not asleep here, not blocked in a wait or join)?"""
-        frames = sys._current_frames()
+        # CPython 3.11's sys._current_frames holds the thread-list lock while it makes frame objects; a GC pass
+        # started there that frees a threading.local takes the same lock and the process hangs for good (seen
+        # once: a pytest worker stuck at 0 % CPU).  Callers hold self._cv, so the switch is not raced here.
+        enabled = gc.isenabled()
+        gc.disable()
+        try:
+            frames = sys._current_frames()
+        finally:
+            if enabled:
+                gc.enable()
         for tid in list(self._participants):
             if tid in self._sleepers:
                 continue
@@ -112,9 +131,10 @@ class VirtualClock:
             if f is None:  # ended
                 self._participants.discard(tid)
                 continue
-            # blocked in Thread.join, Event.wait or Condition.wait (not merely in Event.is_set, say)
+            # blocked in Thread.join, Event.wait or Condition.wait (not merely in Event.is_set, say), and
+            # not inside Thread.start: there it waits for a new thread to begin, which takes no virtual time
             if not (f.f_code.co_filename.endswith("threading.py")
-                    and f.f_code.co_name in ("wait", "join", "_wait_for_tstate_lock")):
+                    and f.f_code.co_name in ("wait", "join", "_wait_for_tstate_lock")) or _starting(f):
                 return True
         return False
 
@@ -322,3 +342,89 @@ class LeapClock:
         import time
 
         return time.time() + self.skipped
+
+
+class _CliClock:
+    """The clock ``mission.fly.run`` makes before it starts the simulator: a :class:`VirtualClock` once the
+    memory-transport fleet exists (:func:`virtual_cli` binds it; nothing reads the clock before that)."""
+
+    def __init__(self) -> None:
+        self.inner: VirtualClock | None = None
+
+    def _clock(self) -> VirtualClock:
+        if self.inner is None:
+            raise RuntimeError("virtual_cli: the clock was read before the simulated fleet started")
+        return self.inner
+
+    def now(self) -> float:
+        return self._clock().now()
+
+    def sleep(self, seconds: float) -> None:
+        self._clock().sleep(seconds)
+
+
+def virtual_cli(monkeypatch: Any, *, at: Sequence[tuple[float, Callable[[sim.SimFleet], Any]]] = ()
+                ) -> dict[str, Any]:
+    """Put ``covphoto fly --sim N`` (the console script's own code, called in this process) on virtual time.
+
+    The command runs as it does for a user -- its arguments, mission, world and cameras, recording, Fleet,
+    pymavlink backend, learning loop, output -- with three pieces of I/O replaced for this test
+    (``monkeypatch``): the simulated fleet's transport is memory (``SimFleet(transport="memory")``), each
+    vehicle's link a :class:`MemoryLink`, and the run's clock a :class:`VirtualClock` on that fleet.  The Fleet
+    computes in its own process (``offload=False``: a coverage child process would compute on real time) and
+    runs the learning jobs inline.  What the real-time, real-socket command adds (UDP, the setpoint stream's
+    timing, the worker processes) is flown by ``test_fly_sim.py``'s SIGINT test, whose process runs the same
+    command.  Returns a dict that holds, after the run, ``"fleet"`` (the SimFleet) and ``"clock"``.
+    """
+    import covphoto.commands.fly as fly_command
+    import mission.backends
+    import mission.clock
+    import mission.fleet
+    from mission import mavlink_vehicle
+    from mission.learning import InlineExecutor
+    from mission.mavlink_vehicle import MavlinkVehicle
+
+    seen: dict[str, Any] = {}
+    cli_clock = _CliClock()
+    real_simulated_fleet = fly_command.simulated_fleet
+    real_fleet = mission.fleet.Fleet
+
+    @contextlib.contextmanager
+    def memory_fleet(n: int, cfg: MissionConfig, **kw: Any) -> Iterator[tuple[sim.SimFleet, MissionConfig]]:
+        with real_simulated_fleet(n, cfg, transport="memory", **kw) as (fleet, cfg):
+            clock = VirtualClock(fleet, at=at)
+            cli_clock.inner = clock
+            streamers: dict[float, _Streamer] = {}
+            monkeypatch.setattr(mavlink_vehicle._Streamer, "get",
+                                classmethod(lambda cls, rate: streamers.setdefault(rate, _Streamer(clock, rate))))
+            # the console script loads the kernels from numba's cache; here they compile before take-off
+            warm_kernels(cfg, build_coverage(cfg), np.array([e.start for e in fleet.endpoints]))
+            seen.update(fleet=fleet, clock=clock)
+            yield fleet, cfg
+
+    def open_memory_vehicles(cfg: MissionConfig, clock: Any, *, stream_rate_hz: float | None = None):
+        assert cfg.backend == "pymavlink", "virtual_cli flies the pymavlink backend"
+        fleet, inner = seen["fleet"], cli_clock._clock()
+        rate = stream_rate_hz or max(cfg.rate_hz, 10.0)  # as mission.backends.open_vehicles
+        ports = {e.client_port: fleet.port(i) for i, e in enumerate(fleet.endpoints)}
+        vehicles = [MavlinkVehicle(MemoryLink(inner, ports[int(vc.connect.rsplit(":", 1)[1])], vc.connect),
+                                   vc.system_id, name=vc.label, origin=cfg.origin, home_offset=vc.home_offset,
+                                   clock=clock, stream_rate_hz=rate) for vc in cfg.vehicles]
+
+        def close() -> None:
+            for v in vehicles:
+                v.close()
+
+        return vehicles, close
+
+    class InProcessFleet(real_fleet):
+        def __init__(self, *args: Any, **kw: Any) -> None:
+            kw["offload"] = False
+            kw.setdefault("learning_executor", InlineExecutor())
+            super().__init__(*args, **kw)
+
+    monkeypatch.setattr(fly_command, "simulated_fleet", memory_fleet)
+    monkeypatch.setattr(mission.clock, "MonotonicClock", lambda: cli_clock)
+    monkeypatch.setattr(mission.backends, "open_vehicles", open_memory_vehicles)
+    monkeypatch.setattr(mission.fleet, "Fleet", InProcessFleet)
+    return seen

@@ -100,7 +100,8 @@ def test_simulated_flight_recording_agrees_with_the_fleet(tmp_path, capsys, monk
         finally:
             stop.set()
             observer.join(timeout=5)
-    t_end = clock.now() - t0
+        # the mission's end on the fleet's clock, read before the emulator shuts down
+        t_end = clock.now() - t0
     for c in result.captures:
         path = urlparse(c.file_url).path if c.file_url.startswith("file:") else c.file_url
         if not path or c.position is None:
