@@ -18,13 +18,22 @@ and the uniform grid of N is imaged by the same camera.  Columns:
 - ``converge s``: seconds of the coverage phase until convergence (``flight_s``);
 - ``images``: images taken for learning; ``points``: 3D points that ``covphoto reconstruct`` gets from the
   final image set (one image per vehicle), learned / known / grid;
-- ``min sep``: the smallest pairwise distance under control (m; the separation is 1 m), and in brackets to
+- ``min sep``: the smallest pairwise distance from the take-off to the end of the control phase (m; the
+  separation is 1 m: the fleet's running minimum on its last control log line), and in brackets to
   the end of the landing (the hold and AUTO.LAND keep no one apart); each flight's JSON is kept beside its log.
+
+Seed s flies ``--start-seed s --world-seed s`` (other starts, another draw of the world), the same for the
+learned flight, the known-phi one and the grid's images.  After the per-flight table comes the summary per
+scenario: mean ± standard deviation over the seeds of the learned H_h as a ratio to the known-phi flight's of the
+same seed (the baseline, flown by the same process) and to the grid's, how many seeds met the issue's goal
+(learned within 10 % of known and below the grid, both converged), the convergence time ratio and the smallest
+separations.
 
 Run::
 
-    python bench/bench_learn.py                     # both scenarios, one run each (about 15 min on 2 cores)
-    python bench/bench_learn.py --scenario phi1:9 --runs 2
+    python bench/bench_learn.py                     # both scenarios, seed 0 (about 20 min on 2 cores)
+    python bench/bench_learn.py --seeds 3 --no-points   # three seeds, no reconstructions (about 35 min)
+    python bench/bench_learn.py --scenario phi1:9 --seeds 2 --first-seed 3
 
 Numbers depend on the machine and its load (SIFT and the renders share the cores with the emulator); nothing
 is asserted.
@@ -83,15 +92,16 @@ timeout_s = 400
     return path
 
 
-def fly(mission: Path, n: int, images: Path, learn: bool, log: Path) -> dict:
+def fly(mission: Path, n: int, images: Path, learn: bool, log: Path, seed: int = 0) -> dict:
     cmd = [sys.executable, "-m", "covphoto.cli", "fly", str(mission), "--sim", str(n), "--json", "--no-rrd",
-           "--image-dir", str(images)] + (["--density", "learn"] if learn else [])
+           "--image-dir", str(images), "--start-seed", str(seed), "--world-seed", str(seed)] + (
+        ["--density", "learn"] if learn else [])
     with open(log, "w") as err:
         p = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=err, text=True, timeout=1200)
     log.with_suffix(".json").write_text(p.stdout)
     out = json.loads(p.stdout)
-    # the fleet's min_separation runs to the landing (AUTO.LOITER / AUTO.LAND keep no one apart); the control
-    # phase's is on its once-a-second log lines
+    # the fleet's min_separation runs to the landing (AUTO.LOITER / AUTO.LAND keep no one apart); the one to the
+    # control phase's end (from the take-off on) is on its once-a-second log lines
     seps = [float(line.split("min sep ")[1].split()[0]) for line in log.read_text().splitlines()
             if " t=" in line and "min sep " in line]
     out["control_min_separation"] = seps[-1] if seps else float("nan")
@@ -121,19 +131,20 @@ def reconstruct(folder: Path, work: Path) -> int:
         return 0
 
 
-def grid_images(mission: Path, n: int, dest: Path) -> Path:
-    """The uniform grid of n imaged by the flown camera over the same world (fly --sim's default world)."""
+def grid_images(mission: Path, n: int, dest: Path, seed: int = 0) -> Path:
+    """The uniform grid of n imaged by the flown camera over the same world (fly --sim's world of ``seed``)."""
     from covphoto.commands.fly import _renderer
     from mission.config import load_mission
     from sim.camera import capture_set
 
     cfg = load_mission(mission)
-    render = _renderer("mission", cfg, 800, 0)
+    render = _renderer("mission", cfg, 800, seed)
     capture_set(render, grid_configuration(Region(cfg.vertices), n), str(dest), altitude=cfg.altitude)
     return dest
 
 
-def run_scenario(preset: str, n: int, work: Path) -> dict:
+def run_scenario(preset: str, n: int, work: Path, seed: int = 0, points: bool = True) -> dict:
+    """One (start, world) seed of one scenario: the learned flight, the known-phi flight and the grid."""
     side = SIDES.get(n, SIM_SIDE_M)
     k = side / 1.5
     mission = mission_toml(preset, side, work / f"{preset}.toml")
@@ -141,20 +152,23 @@ def run_scenario(preset: str, n: int, work: Path) -> dict:
     truth = GaussianMixture(truth.amplitudes, truth.means * k, truth.sigmas * k, truth.floor)
     region = Region([[0, 0], [side, 0], [side, side], [0, side]])
     cov = Coverage(region, truth, radius=0.5 * k)
-    row: dict = {"scenario": f"{preset} n = {n} ({side:g} m)"}
+    row: dict = {"scenario": f"{preset} n = {n} ({side:g} m)", "seed": seed}
     outs = {}
     for name, learn in (("learned", True), ("known", False)):
-        print(f"  {preset} n={n}: flying {name} ...", file=sys.stderr, flush=True)
-        outs[name] = out = fly(mission, n, work / f"{name}-images", learn, work / f"{name}.log")
+        print(f"  {preset} n={n} seed {seed}: flying {name} ...", file=sys.stderr, flush=True)
+        outs[name] = out = fly(mission, n, work / f"{name}-images", learn, work / f"{name}.log", seed)
         row[f"{name} outcome"] = out["outcome"]
         row[f"{name} H_h"] = cov.evaluate(np.array(out["final"])).H_h if out["final"] else float("nan")
         row[f"{name} s"] = out["flight_s"] if out["outcome"] == "converged" else float("nan")
         row[f"{name} min sep"] = out["control_min_separation"]
         row[f"{name} min sep all"] = out["min_separation"]
-        print(f"  reconstructing {name} ...", file=sys.stderr, flush=True)
-        row[f"{name} points"] = reconstruct(final_set(out, work / f"{name}-final"), work / f"{name}-sfm")
+        row[f"{name} late"] = out["late_cycles"] / max(out["cycles"], 1)
+        if points:
+            print(f"  reconstructing {name} ...", file=sys.stderr, flush=True)
+            row[f"{name} points"] = reconstruct(final_set(out, work / f"{name}-final"), work / f"{name}-sfm")
     row["grid H_h"] = cov.evaluate(grid_configuration(region, n)).H_h
-    row["grid points"] = reconstruct(grid_images(mission, n, work / "grid-images"), work / "grid-sfm")
+    if points:
+        row["grid points"] = reconstruct(grid_images(mission, n, work / "grid-images", seed), work / "grid-sfm")
     lr = outs["learned"].get("learning") or {}
     est = GaussianMixture.from_dict(lr["learned_density"]) if lr else None
     row["k"] = f"{est.components if est else 0} / {truth.components}"
@@ -165,18 +179,56 @@ def run_scenario(preset: str, n: int, work: Path) -> dict:
     return row
 
 
+def met(r: dict) -> bool:
+    """The issue's goal: within 10 % of the known-phi H_h and below the grid's (and both flights converged)."""
+    return (r["learned outcome"] == "converged" and r["known outcome"] == "converged"
+            and r["learned H_h"] <= 1.1 * r["known H_h"] and r["learned H_h"] < r["grid H_h"])
+
+
 def table(rows: list[dict]) -> str:
-    head = ("| scenario | peak err m | k | H_h learned | H_h known | H_h grid | vs known | converge s learned / known "
-            "| images | points learned / known / grid | min sep learned / known (to the landing) |")
+    """One line per flight pair (scenario, seed)."""
+    head = ("| scenario | seed | peak err m | k | H_h learned | H_h known | H_h grid | vs known | goal "
+            "| converge s learned / known | images | points learned / known / grid "
+            "| min sep learned / known (to the landing) | late cycles learned / known |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         vs = r["learned H_h"] / r["known H_h"] - 1
+        pts = (f"{r['learned points']} / {r['known points']} / {r['grid points']}" if "grid points" in r else "-")
         lines.append(
-            f"| {r['scenario']} | {r['peak err']:.2f} | {r['k']} | {r['learned H_h']:.1f} | {r['known H_h']:.1f} | "
-            f"{r['grid H_h']:.1f} | {100 * vs:+.1f} % | {r['learned s']:.0f} / {r['known s']:.0f} | {r['images']} | "
-            f"{r['learned points']} / {r['known points']} / {r['grid points']} | "
+            f"| {r['scenario']} | {r['seed']} | {r['peak err']:.2f} | {r['k']} | {r['learned H_h']:.1f} | "
+            f"{r['known H_h']:.1f} | {r['grid H_h']:.1f} | {100 * vs:+.1f} % | {'met' if met(r) else 'missed'} | "
+            f"{r['learned s']:.0f} / {r['known s']:.0f} | {r['images']} | {pts} | "
             f"{r['learned min sep']:.2f} / {r['known min sep']:.2f} "
-            f"({r['learned min sep all']:.2f} / {r['known min sep all']:.2f}) |")
+            f"({r['learned min sep all']:.2f} / {r['known min sep all']:.2f}) | "
+            f"{100 * r['learned late']:.1f} % / {100 * r['known late']:.1f} % |")
+    return "\n".join(lines)
+
+
+def _ms(x: list[float], fmt: str = "{:.2f}") -> str:
+    a = np.asarray(x, float)
+    a = a[np.isfinite(a)]
+    if not len(a):
+        return "-"
+    return (fmt + " ± " + fmt).format(a.mean(), a.std(ddof=1) if len(a) > 1 else 0.0) + (
+        f" ({len(a)})" if len(a) < len(x) else "")
+
+
+def summary(rows: list[dict]) -> str:
+    """Per scenario over its seeds: mean ± standard deviation, the learned flight as ratios to phi known."""
+    head = ("| scenario | runs | goal met | H_h learned / known | H_h learned / grid | H_h known / grid "
+            "| converge s learned / known | min sep learned (known) m, to the control's end | to the landing |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for sc in dict.fromkeys(r["scenario"] for r in rows):
+        rs = [r for r in rows if r["scenario"] == sc]
+        lk = [r["learned H_h"] / r["known H_h"] for r in rs]
+        lg = [r["learned H_h"] / r["grid H_h"] for r in rs]
+        kg = [r["known H_h"] / r["grid H_h"] for r in rs]
+        ts = [r["learned s"] / r["known s"] for r in rs]
+        lines.append(
+            f"| {sc} | {len(rs)} | {sum(met(r) for r in rs)} / {len(rs)} | {_ms(lk)} | {_ms(lg)} | {_ms(kg)} | "
+            f"{_ms(ts, '{:.1f}')} | {min(r['learned min sep'] for r in rs):.2f} "
+            f"({min(r['known min sep'] for r in rs):.2f}) | {min(r['learned min sep all'] for r in rs):.2f} "
+            f"({min(r['known min sep all'] for r in rs):.2f}) |")
     return "\n".join(lines)
 
 
@@ -184,19 +236,25 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenario", action="append", metavar="PRESET:N",
                     help="phi1:9 and phi2:16 by default (repeatable)")
-    ap.add_argument("--runs", type=int, default=1)
+    ap.add_argument("--seeds", type=int, default=1,
+                    help="K (start, world) seeds per scenario: seed s flies --start-seed s --world-seed s")
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--no-points", action="store_true", help="skip the reconstructions (the flights alone)")
     ap.add_argument("--keep", metavar="DIR", help="keep the flights' images, logs and models in DIR")
     args = ap.parse_args(argv)
     scenarios = [(s.split(":")[0], int(s.split(":")[1])) for s in (args.scenario or ["phi1:9", "phi2:16"])]
     os.environ.setdefault("COVPHOTO_RUNS_DIR", tempfile.mkdtemp(prefix="bench-learn-runs-"))
     rows = []
     for preset, n in scenarios:
-        for k in range(args.runs):
-            work = Path(args.keep) / f"{preset}-{n}-{k}" if args.keep else Path(tempfile.mkdtemp(prefix="bench-learn-"))
+        for seed in range(args.first_seed, args.first_seed + args.seeds):
+            work = (Path(args.keep) / f"{preset}-{n}-{seed}" if args.keep
+                    else Path(tempfile.mkdtemp(prefix="bench-learn-")))
             work.mkdir(parents=True, exist_ok=True)
-            rows.append(run_scenario(preset, n, work))
+            rows.append(run_scenario(preset, n, work, seed, points=not args.no_points))
             print(table(rows[-1:]), file=sys.stderr, flush=True)
     print(table(rows))
+    print()
+    print(summary(rows))
     return 0
 
 

@@ -18,7 +18,9 @@ switch, the final hold and the capture time are agreed from every vehicle's
 telemetry, on the UNIX clock, without any agent-to-agent message.  Hold, capture
 at the agreed time (reported with its geotag, and the image if the vehicle has a
 camera), land.  A neighbour silent for 3 s or out of OFFBOARD is dropped by every
-agent, and the rest re-cover Q.  Exit statuses: :mod:`mission.outcome`.
+agent, and the rest re-cover Q.  With ``--density learn`` the agent learns phi from its own images only
+(:mod:`mission.learning`; no agent hears another's), while the stages, the hold and the capture time stay the
+agreement's.  Exit statuses: :mod:`mission.outcome`.
 """
 
 from __future__ import annotations
@@ -121,10 +123,15 @@ class AgentResult:
     capture: dict | None = None
     #: messages per second the agent received from the network while it ran
     rx_per_s: float | None = None
+    #: ``density = "learn"``: :meth:`mission.learning.InFlightLearning.report` at the end (its own images only)
+    learning: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         d = dict(vars(self))
         d["min_separation"] = self.min_separation if np.isfinite(self.min_separation) else None
+        if self.learning is not None:  # as `covphoto fly --json` has them
+            d["learned_density"] = self.learning["learned_density"]
+            d["samples"] = self.learning["samples"]
         return d
 
 
@@ -174,7 +181,8 @@ def agreement_tuning(cfg: Any, tuning: Any, stages: int) -> Any:
 
 def run_agent(cfg: Any, coverage: Any, vehicle: Any, neighbours: NeighbourTable, origin: Any, *,
               clock: Any, stop: threading.Event, altitude: float | None = None,
-              recorder: Any | None = None, utc_offset: float | None = None) -> AgentResult:
+              recorder: Any | None = None, utc_offset: float | None = None,
+              learning_executor: Any | None = None) -> AgentResult:
     """Fly one vehicle with the per-agent controller until it and its neighbours are still.
 
     The control phase is the same :class:`~mission.supervisor.Supervisor` as the fleet's, given this
@@ -193,38 +201,68 @@ def run_agent(cfg: Any, coverage: Any, vehicle: Any, neighbours: NeighbourTable,
     utc_offset : float, optional
         UNIX time minus ``clock`` (default: read from the machine's clock now); the agreed stage and
         capture times lie on the UNIX clock, which every agent's machine keeps synchronised.
+    learning_executor : concurrent.futures.Executor, optional
+        ``density = "learn"``: where SIFT and the refits run (default one worker process,
+        :func:`mission.learning.worker_executor`).
+
+    Notes
+    -----
+    ``density = "learn"``: the agent learns phi from its own images only (MAVProxy carries no agent's
+    messages to another, so there is no parameter consensus); the stage switch, the convergence and the
+    capture time stay the agreement's, which holds open while any agent's refit keeps it moving.
     """
     from covphoto import recording
     import time
 
     from mission.agreement import Agreement
     from mission.controller import AgentController
+    from mission.fleet import AT_ALTITUDE_M, AT_ALTITUDE_WAIT_S
+    from mission.clock import wait_until
     from mission.offboard import Runner, Step, Timeouts
     from mission.safety import SafetyLimits, fence_from_vertices
-    from mission.supervisor import Pacer, Supervisor, Tuning
+    from mission.supervisor import Event, Pacer, Supervisor, Tuning
+    from mission.supervisor import Phase as SupervisorPhase
 
     rec = recorder if recorder is not None else recording.Recorder(None)
     t0 = clock.now()
     rec.log_region(cfg.vertices)
-    if hasattr(coverage, "density"):  # a RemoteCoverage proxy may not carry them
-        rec.log_density(coverage.density, coverage.region)
+    local = getattr(coverage, "local", coverage)  # a RemoteCoverage proxy's own copy of the problem
+    if hasattr(local, "density") and not cfg.learn:  # a learned phi is logged as it evolves, from its start on
+        rec.log_density(local.density, local.region)
     cycle = 0
     runner = Runner(vehicle, cfg.altitude if altitude is None else altitude,
-                    Timeouts(takeoff=cfg.step_timeout_s + 10, offboard=cfg.step_timeout_s / 2), clock)
+                    Timeouts(takeoff=cfg.step_timeout_s + 10, offboard=cfg.step_timeout_s / 2), clock,
+                    capture=cfg.capture)
     limits = SafetyLimits(dt=1.0 / cfg.rate_hz, max_speed=cfg.max_speed,
                           min_separation=cfg.min_separation + cfg.margin, fence=fence_from_vertices(cfg.vertices),
                           gamma=min(1.0, cfg.barrier_rate / cfg.rate_hz))
     tuning = Tuning.from_config(cfg, min_vehicles=1, neighbour_wait_s=cfg.step_timeout_s)
     ctrl = AgentController(coverage, cfg.gain, cfg.max_speed, cfg.controller, cfg.refine_softness, cfg.refine_speed,
                            cfg.refine_decay_s, cfg.rate_hz)
+    stages = ctrl.stages  # the learning wrapper does not carry it
+    learning = None
+    if cfg.learn:
+        from covphoto import learn
+        from mission.learning import InFlightLearning, LearningController
+
+        ctrl = LearningController(ctrl)
+        learning = InFlightLearning(
+            local.region, learn.LearnSettings(radius=cfg.radius), ctrl, cfg.max_speed,
+            prior=None if not local.density.components else local.density, executor=learning_executor,
+            on_density=lambda t, phi, _report: rec.log_density(phi, local.region, time=t - t0))
     if utc_offset is None:
         utc_offset = time.time() - clock.now()
-    sup = Supervisor(ctrl, limits, tuning, Agreement(agreement_tuning(cfg, tuning, ctrl.stages), utc_offset))
+    sup = Supervisor(ctrl, limits, tuning, Agreement(agreement_tuning(cfg, tuning, stages), utc_offset))
     capture: dict | None = None
     min_sep = float("inf")
     outcome, reason = Outcome.ABORTED, "interrupted"
     heard: set[int] = set()
     final = None
+
+    def final_count() -> int:
+        # learning images are not the synchronised capture: only an image triggered after them counts
+        n = len(vehicle.captures())
+        return n if learning is None else learning.final_count(vehicle.name, n)
 
     def event(e: Any) -> None:
         lvl = {"WARN": logging.WARNING, "ERROR": logging.ERROR}.get(e.level, logging.INFO)
@@ -233,34 +271,51 @@ def run_agent(cfg: Any, coverage: Any, vehicle: Any, neighbours: NeighbourTable,
 
     vehicle.set_origin(origin)
     if not runner.connect() or stop.is_set():
+        if learning is not None:
+            learning.close()
         return AgentResult(vehicle.name, None, False, runner.error or "interrupted", runner.step.value, False, [],
                            [], min_sep, clock.now() - t0, runner.events,
                            (Outcome.ABORTED if stop.is_set() else Outcome.FAILED).value)
     thin_streams(vehicle)
+    if learning is not None and not runner.camera:
+        log.warning("%s: no camera: phi cannot be learned, the agent flies its start (flat or the prior)",
+                    vehicle.name)
+    # the camera probe's answer (at connect): without a camera (PX4 SITL) the agent still captures at the agreed
+    # time, its geotag the report, but triggers nothing and waits for no image
+    sup.cameras = {vehicle.name} if runner.camera else set()
     if hasattr(coverage, "smoothed_h_gradient_agent") and len(cfg.vertices) >= 3:
         # compile (or load) the refinement's kernel now, during take-off, not at the agreed stage switch
         v = np.asarray(cfg.vertices, float)
         coverage.smoothed_h_gradient_agent(v.mean(axis=0), v[:2] * 0.5 + v.mean(axis=0) * 0.5, cfg.refine_softness)
     try:
+        # as the fleet does: OFFBOARD the moment the vehicle is up, holding its take-off point's xy (PX4's
+        # AUTO.LOITER after the take-off drifted 0.5-0.65 m off its target; a zero-velocity OFFBOARD drifts metres)
         if not runner.take_off():
             outcome, reason = Outcome.FAILED, runner.error or "launch failed"
+        elif stop.is_set():
+            outcome, reason = Outcome.ABORTED, "interrupted"
+        elif not runner.start_offboard():
+            outcome, reason = Outcome.FAILED, runner.error or "velocity control refused"
         else:
-            # start together: hold in position until a neighbour is heard and every one heard is up
+            # start together: hold there until a neighbour is heard and every one heard is up (in OFFBOARD, or
+            # by its altitude), and our own climb is finished
             deadline = clock.now() + tuning.neighbour_wait_s
-            log.info("%s: up, holding until the neighbours are up", vehicle.name)
+            log.info("%s: up, holding its take-off point in OFFBOARD until the neighbours are up", vehicle.name)
             nbs: list[Neighbour] = []
             while not stop.is_set() and clock.now() < deadline:
                 nbs = neighbours.fresh()
                 if nbs and all(nb.relative_alt > runner.altitude - 0.5 or nb.mode == "OFFBOARD" for nb in nbs):
                     break
                 clock.sleep(0.1)
+            wait_until(clock, lambda: stop.is_set() or abs((vehicle.state().altitude or 0.0) - runner.altitude)
+                       <= AT_ALTITUDE_M, AT_ALTITUDE_WAIT_S)
             if stop.is_set():
                 outcome, reason = Outcome.ABORTED, "interrupted"
             elif not nbs:
                 outcome, reason = Outcome.FAILED, "heard no neighbour"
                 log.error("%s: heard no neighbour in %g s: not flying alone; landing", vehicle.name,
                           tuning.neighbour_wait_s)
-            elif runner.start_offboard():
+            else:
                 log.info("%s: flying with %d neighbours", vehicle.name, len(nbs))
                 pacer = Pacer(cfg.rate_hz, clock.now())
                 while True:
@@ -270,7 +325,8 @@ def run_agent(cfg: Any, coverage: Any, vehicle: Any, neighbours: NeighbourTable,
                     s = vehicle.state()
                     own = Observation(vehicle.name, s.position if s.position_valid else None, s.velocity,
                                       s.altitude, s.mode, s.mode == "OFFBOARD", s.heartbeat_age, s.battery,
-                                      ready=runner.step == Step.FLYING, captures=len(vehicle.captures()))
+                                      ready=runner.step == Step.FLYING, captures=final_count(),
+                                      home=runner.home_xy)
                     others = neighbour_observations(neighbours.fresh(), origin, now)
                     heard.update(int(o.name[3:]) for o in others)
                     c = sup.step(now, [own] + others)
@@ -290,7 +346,8 @@ def run_agent(cfg: Any, coverage: Any, vehicle: Any, neighbours: NeighbourTable,
                         s = vehicle.state()
                         final = None if s.position is None else [float(x) for x in s.position]
                     if c.capture:
-                        vehicle.trigger_capture()
+                        if runner.camera:
+                            vehicle.trigger_capture()
                         if capture is None:
                             g = neighbours.own()
                             capture = dict(agreed_utc=sup.decision.capture_utc, utc=clock.now() + utc_offset,
@@ -307,17 +364,25 @@ def run_agent(cfg: Any, coverage: Any, vehicle: Any, neighbours: NeighbourTable,
                                         0.0 if s.velocity is None else float(np.hypot(*s.velocity)), s.mode,
                                         s.armed, s.connected)
                         cycle += 1
+                    if learning is not None:
+                        if sup.phase is SupervisorPhase.FLYING:
+                            with_camera = {vehicle.name: vehicle} if runner.camera else {}
+                            capturing = list(with_camera) if runner.step == Step.FLYING else []
+                            for line in learning.cycle(now, with_camera, capturing):
+                                event(Event(now, line, kind="learn"))
+                        else:  # held: the estimate can no longer move us; the CPU is the hold's and the landing's
+                            learning.stop()
                     if sup.done:
                         outcome, reason = sup.outcome, sup.reason
                         break
                     delay = pacer.delay(clock.now())
                     if delay > 0:
                         clock.sleep(delay)
-            else:
-                outcome, reason = Outcome.FAILED, runner.error or "velocity control refused"
             if runner.step in (Step.FLYING, Step.STARTING_OFFBOARD):
                 runner.hold()
     finally:
+        if learning is not None:
+            learning.stop()  # whatever ended the flight: the worker's CPU is the landing's
         if runner.step in (Step.FLYING, Step.HOLDING, Step.STARTING_OFFBOARD, Step.LANDING, Step.TAKING_OFF):
             runner.land()
     s = vehicle.state()
@@ -325,6 +390,16 @@ def run_agent(cfg: Any, coverage: Any, vehicle: Any, neighbours: NeighbourTable,
         rec.log_vehicle(clock.now() - t0, vehicle.name, (*s.position, s.altitude or 0.0), 0.0, s.mode, s.armed,
                         s.connected)
     images = vehicle.captures()
+    report = None
+    if learning is not None:
+        from mission.fly import set_aside
+
+        learning.close()
+        learning.collect({vehicle.name: vehicle} if runner.camera else {})  # reported after the hold
+        images = learning.final_records(vehicle.name, images)
+        report = learning.report()
+        # the image folder holds the final image, as without learning
+        report["image_folders"] = set_aside(learning.files)
     for c in images:
         rec.log_event(clock.now() - t0, f"{vehicle.name} captured image {c.index}", vehicle=vehicle.name,
                       kind="capture")
@@ -337,7 +412,7 @@ def run_agent(cfg: Any, coverage: Any, vehicle: Any, neighbours: NeighbourTable,
     return AgentResult(vehicle.name, final, outcome is Outcome.CONVERGED, reason, runner.step.value, s.landed,
                        sorted(heard), [c.to_dict() for c in images], min_sep, clock.now() - t0,
                        runner.events, outcome.value, capture,
-                       neighbours.received / max(clock.now() - t0, 1e-9))
+                       neighbours.received / max(clock.now() - t0, 1e-9), report)
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -369,10 +444,6 @@ def run(args: argparse.Namespace) -> int:
     url = args.connect
     args.connect = None
     cfg = build_config(args)
-    if cfg.learn:
-        # each agent would learn from its own images, and the agents agree on stages and captures, not densities
-        raise InputError("covphoto agent: phi learned in flight (density learn) is built for `covphoto fly` only; "
-                         "give the agents a density (a preset or a file)")
     if args.origin:
         try:
             lat, lon, alt = (float(x) for x in args.origin.split(","))
@@ -426,5 +497,6 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(res.to_dict()))
     else:
         print(f"{res.name}: {res.outcome}" + ("" if res.reason in (res.outcome, "interrupted") else f" ({res.reason})")
-              + f", final {res.final}, {len(res.captures)} capture(s), landed={res.landed}")
+              + f", final {res.final}, {len(res.captures)} capture(s), landed={res.landed}"
+              + ("" if res.learning is None else f", phi learned from {res.learning['images']} of its own images"))
     return exit_status(Outcome.ABORTED if stop.is_set() else Outcome(res.outcome), res.landed)

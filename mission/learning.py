@@ -109,16 +109,32 @@ class InlineExecutor(Executor):
         return f
 
 
+#: How much nicer than the fleet the learning worker runs (os.nice steps).
+WORKER_NICE = 10
+
+
+def _worker_init(parent: int) -> None:
+    from mission.compute import _detach_from_terminal
+
+    _detach_from_terminal(parent)
+    # SIFT and the refits yield the CPU to the fleet's loop, its controller worker and the links: they can
+    # wait a cycle, a setpoint cannot (a learning flight's SIFT kept one of two cores busy)
+    try:
+        os.nice(WORKER_NICE)
+    except (AttributeError, OSError):
+        pass
+
+
 def worker_executor() -> Executor:
-    """One spawned worker process for SIFT and the refits (see the module docstring)."""
+    """One spawned worker process for SIFT and the refits, at a lower priority than the fleet (module docstring)."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    from mission.compute import _detach_from_terminal, _terminal_signals_ignored
+    from mission.compute import _terminal_signals_ignored
 
     with _terminal_signals_ignored():  # a terminal's Ctrl-C is the fleet's to handle (mission.compute)
         return ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_detach_from_terminal, initargs=(os.getpid(),))
+                                   initializer=_worker_init, initargs=(os.getpid(),))
 
 
 def _sift(path: str) -> tuple[np.ndarray, tuple[int, int]]:
@@ -232,6 +248,8 @@ class InFlightLearning:
         self.images = 0
         #: local files of the images taken for learning (set aside after the flight: not the final set)
         self.files: list[str] = []
+        #: set by :meth:`stop` (the hold): images are only noted from then on
+        self.stopped = False
         self._start_density: GaussianMixture | None = learn.control_density(self.state)
         controller.set_density(self._start_density, restart=False)
 
@@ -244,6 +262,9 @@ class InFlightLearning:
         trigger on the cadence now (under control, flying the coverage law: not once the fleet holds).
         """
         lines: list[str] = []
+        if self.stopped:
+            self.collect(vehicles)
+            return lines
         if self._start_density is not None:  # the start (flat, or the prior) is the first version of the estimate
             if self.on_density is not None:
                 self.on_density(now, self._start_density, self.report())
@@ -328,6 +349,28 @@ class InFlightLearning:
         self.controller.settled = settled
         return lines
 
+    def stop(self) -> None:
+        """The fleet holds: no more SIFT or refits (jobs not started are dropped, the estimate stands).
+
+        From the hold on the estimate can no longer move the fleet, so the worker's CPU goes back to the
+        hold, the capture and the landing: a learning flight's SIFT backlog used to run through them.
+        """
+        if not self.stopped:
+            self.stopped = True
+            self.executor.shutdown(wait=False, cancel_futures=True)
+            self._pending = [p for p in self._pending if p.future.done() and not p.future.cancelled()]
+
+    def collect(self, vehicles: Mapping[str, Capturer]) -> None:
+        """Note the files of learning images reported after :meth:`stop` (set aside with the others)."""
+        for n, v in vehicles.items():
+            for rec in sorted(v.captures(), key=lambda r: r.index)[: self.triggered.get(n, 0)]:
+                key = (n, rec.index)
+                if key not in self.seen:
+                    self.seen.add(key)
+                    path = local_path(rec.file_url)
+                    if rec.ok and path is not None:
+                        self.files.append(path)
+
     def final_count(self, name: str, records: int) -> int:
         """How many of a vehicle's ``records`` reported images are not learning ones (the supervisor's count).
 
@@ -350,5 +393,6 @@ class InFlightLearning:
         return out
 
     def close(self) -> None:
-        """Stop the worker (jobs not started are dropped)."""
+        """Stop the worker (jobs not started are dropped); idempotent."""
+        self.stopped = True
         self.executor.shutdown(wait=False, cancel_futures=True)

@@ -286,22 +286,15 @@ def test_mission_file_and_flag_say_learn(tmp_path):
     assert not build_config(parser.parse_args(["--sim", "4", "--density", "phi2"])).learn
 
 
-def test_a_learning_mission_without_a_world_names_the_flag_and_agent_refuses():
-    import argparse
-
+def test_a_learning_mission_without_a_world_names_the_flag():
+    # (`covphoto agent --density learn` is built: tests/mission/test_agent_learning.py flies two learning agents)
     from covphoto.commands.fly import _renderer
     from covphoto.errors import InputError
-    from mission import agent
     from mission.config import default_mission
 
     cfg = default_mission().with_overrides(learn=True, density={"floor": 1.0, "components": []})
     with pytest.raises(InputError, match="--world phi1"):
         _renderer("mission", cfg, 64, 0)
-    parser = argparse.ArgumentParser()
-    agent.configure(parser)
-    args = parser.parse_args(["--connect", "udpin://127.0.0.1:9", "--system-id", "1", "--density", "learn"])
-    with pytest.raises(InputError, match="covphoto fly"):
-        agent.run(args)
 
 
 class HeldExecutor(InlineExecutor):
@@ -349,3 +342,55 @@ def test_a_slow_worker_slows_the_cadence_and_late_images_stay_learning_ones():
     assert lrn.final_count(n, len(recs)) == 1  # ...until an image beyond the learning ones is there
     final = lrn.final_records(n, recs)
     assert [r.index for r in final] == [2]
+
+
+def test_the_learning_worker_runs_below_the_fleets_priority():
+    """SIFT and the refits can wait a cycle, a setpoint cannot: the worker yields the CPU to the fleet's loop."""
+    import os
+
+    from mission.learning import WORKER_NICE, worker_executor
+
+    ex = worker_executor()
+    try:
+        assert ex.submit(os.nice, 0).result(timeout=60) == min(19, os.nice(0) + WORKER_NICE)
+    finally:
+        ex.shutdown()
+
+
+class _Delayed:
+    """A camera whose images are reported only once ``released`` (a learning image that arrives after the hold)."""
+
+    def __init__(self, cam: _Camera) -> None:
+        self.cam, self.released = cam, False
+
+    def trigger_capture(self) -> None:
+        self.cam.trigger_capture()
+
+    def captures(self) -> list[CaptureRecord]:
+        return self.cam.captures() if self.released else []
+
+
+def test_at_the_hold_the_learning_stops_and_its_images_are_still_set_aside():
+    """From the hold on the estimate moves no one: no more SIFT or refits (a backlog used to run through the hold,
+    the capture and the landing), jobs not started are dropped, and images that arrive later are still noted."""
+    plant = Plant(STARTS[:2])
+    cams = ScriptedCameras(plant, PHI1_6M)
+    ex = HeldExecutor()
+    lrn = InFlightLearning(REGION, learn.LearnSettings(radius=R), LearningController(fleet_controller(PHI1_6M)),
+                           1.0, executor=ex, features=cams.features)
+    first, second = plant.names
+    vehicles = {first: cams.vehicle(first), second: _Delayed(cams.vehicle(second))}
+    for k in range(40):  # both take their first image; the second's is not reported yet
+        cams.now = k * 0.05
+        lrn.cycle(cams.now, vehicles, plant.names)
+    assert lrn.triggered == {first: 1, second: 1} and len(ex.jobs) == 1 and not ex.jobs[0][0].done()
+    shut = []
+    ex.shutdown = lambda wait=True, cancel_futures=False: shut.append(cancel_futures)
+    lrn.stop()  # the hold
+    assert shut == [True] and lrn.stopped
+    vehicles[second].released = True
+    for k in range(40, 200):
+        cams.now = k * 0.05
+        lrn.cycle(cams.now, vehicles, plant.names)
+    assert len(ex.jobs) == 1 and lrn.triggered == {first: 1, second: 1}  # nothing triggered or submitted since
+    assert sorted(lrn.files) == ["/virtual/sys1/0000.png", "/virtual/sys2/0000.png"]  # both set aside

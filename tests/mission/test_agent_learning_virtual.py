@@ -1,0 +1,85 @@
+"""``run_agent`` with ``density = "learn"``: two agents over the PX4-like emulator on virtual time.
+
+The shell itself (mission.agent.run_agent: its runner, its NeighbourTable, the supervisor and agreement, the
+learner over its own vehicle, the capture, the set-aside) with the pymavlink backend over
+``sim.SimFleet(transport="memory")`` and the world camera's renders, real SIFT run inline.  Each agent hears
+every vehicle's telemetry (what MAVProxy delivers), never another agent.  No sockets, no sleeps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from flying import PHI1_6M, fast_mission_file  # noqa: E402
+from virtual_fleet import virtual_vehicles, warm_kernels  # noqa: E402
+
+from covphoto import GaussianMixture  # noqa: E402
+
+
+class _Network:
+    """Every vehicle's link, as one agent hears them (MAVProxy's fan-out): ``subscribe_all`` on each."""
+
+    def __init__(self, links) -> None:
+        self.links = links
+
+    def subscribe_all(self, handler) -> None:
+        for lk in self.links:
+            lk.subscribe_all(handler)
+
+
+@pytest.mark.slow
+def test_two_learning_agents_fly_the_emulator_learn_and_capture_together(monkeypatch, tmp_path):
+    from covphoto.commands.fly import _renderer
+    from mission.agent import NeighbourTable, run_agent
+    from mission.config import build_coverage
+    from mission.fly import build_config, configure, sim_layout
+    from mission.learning import InlineExecutor
+    from mission.vehicle import GeoPoint
+
+    ap = argparse.ArgumentParser()
+    configure(ap)
+    cfg = build_config(ap.parse_args([fast_mission_file(tmp_path / "m.toml"), "--density", "learn"]))
+    layout = sim_layout(cfg, 2, seed=1)
+    coverage = build_coverage(cfg)
+    warm_kernels(cfg, coverage, layout)
+    results: list = [None, None]
+    sim_kw = {"renderer": _renderer("mission", cfg, 200, 0), "image_dir": str(tmp_path / "images")}
+    with virtual_vehicles(layout, monkeypatch, sim_kw=sim_kw, stream_rate_hz=max(cfg.rate_hz, 10.0)) as (
+            vehicles, fleet, clock):
+        origin = GeoPoint(*fleet.home)
+        cfg = cfg.with_overrides(origin=origin, backend="pymavlink")
+        net = _Network([v.link for v in vehicles])
+        stop = threading.Event()
+
+        def agent(k: int) -> None:
+            v = vehicles[k]
+            table = NeighbourTable(net, v.system_id, clock)
+            results[k] = run_agent(cfg, coverage, v, table, origin, clock=clock, stop=stop, utc_offset=1e9,
+                                   learning_executor=InlineExecutor())
+
+        threads = [threading.Thread(target=agent, args=(k,), daemon=True) for k in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(600)
+    assert all(r is not None for r in results)
+    truth = GaussianMixture.from_dict(PHI1_6M)
+    for r in results:
+        assert r.outcome == "converged", (r.name, r.reason)
+        d = r.to_dict()
+        assert d["learning"]["images"] > 0 and d["samples"] == 16 * d["learning"]["images"]
+        learned = GaussianMixture.from_dict(d["learned_density"])
+        assert np.min(np.linalg.norm(learned.means - truth.means[0], axis=1)) < 0.5, (r.name, learned)  # r = 2 m
+        # the final image is the one after the learning images, and the learning ones are set aside
+        assert len(r.captures) == 1 and r.capture["image"] == r.captures[0]
+        assert d["learning"]["image_folders"] and all(f.endswith("learning") for f in d["learning"]["image_folders"])
+        assert r.min_separation >= cfg.min_separation, r.min_separation
+        assert 0.0 <= r.capture["utc"] - r.capture["agreed_utc"] < 0.25  # triggered in the agreed control cycle
+    assert abs(results[0].capture["agreed_utc"] - results[1].capture["agreed_utc"]) < 1e-6
