@@ -187,6 +187,7 @@ class Fleet:
         self.min_separation = float("inf")
         self._cameras: CameraPlan | None = None
         self._busy: dict[str, threading.Thread] = {}
+        self._final_at: dict[str, np.ndarray] = {}  # the supervisor's at_finish: measured where each held
         self._monitor_stop = threading.Event()
         self._last_pos: dict[str, np.ndarray] = {}
         self.limits = SafetyLimits(
@@ -312,7 +313,8 @@ class Fleet:
             for r in self.runners:
                 if r.name in held_names:
                     s = r.vehicle.state()
-                    final[r.name] = None if s.position is None else [float(x) for x in s.position]
+                    p = self._final_at.get(r.name, s.position)
+                    final[r.name] = None if p is None else [float(x) for x in p]
         finally:
             # land everyone airborne, whatever happened above
             landers = [r for r in self.runners
@@ -332,6 +334,8 @@ class Fleet:
                 self._remote.close()
             if self.learning is not None:
                 self.learning.close()
+                # learning images reported after the hold are set aside with the others, not left in the final set
+                self.learning.collect({r.name: r.vehicle for r in self.runners})
 
         for r in self.runners:
             if r.name not in final:
@@ -403,7 +407,7 @@ class Fleet:
             r.name, s.position if s.position_valid else None, s.velocity, s.altitude, s.mode,
             offboard=s.phase == Phase.VELOCITY or s.mode == "OFFBOARD", heartbeat_age=s.heartbeat_age,
             battery=s.battery, own=True, ready=r.step == Step.FLYING and not self._is_busy(r),
-            busy=self._is_busy(r), captures=self._captures(r))
+            busy=self._is_busy(r), captures=self._captures(r), home=r.home_xy)
 
     def _captures(self, r: Runner) -> int:
         n = len(r.vehicle.captures())
@@ -451,8 +455,11 @@ class Fleet:
                 sup.set_held([r.name for r, h in zip(hold, ok) if h])
             for n in c.capture:
                 runners[n].vehicle.trigger_capture()
-            if self.learning is not None and sup.phase in (SupervisorPhase.FLYING, SupervisorPhase.SETTLING):
-                self._learn(now, runners, capture=sup.phase is SupervisorPhase.FLYING)  # no trigger once holding
+            if self.learning is not None:
+                if sup.phase is SupervisorPhase.FLYING:
+                    self._learn(now, runners)
+                else:  # held: the estimate can no longer move anyone; the CPU is the hold's and the landing's
+                    self.learning.stop()
             if c.positions:
                 cycles += 1
                 names = list(c.positions)
@@ -472,16 +479,16 @@ class Fleet:
                              "upper": float(ev.H_g) / self.coverage.beta ** 2}
                 self.rec.log_step(cycles, P, costs=costs, radius=cfg.radius, time=now - self._t0, labels=names)
             if sup.done:
+                self._final_at = dict(sup.at_finish)  # where they held, not the take-off points they returned to
                 return sup.outcome, sup.reason, cycles, pacer.late, history, list(sup.held)
             delay = pacer.delay(self.clock.now())
             if delay > 0:
                 self.clock.sleep(delay)
 
-    def _learn(self, now: float, runners: dict[str, Runner], capture: bool) -> None:
+    def _learn(self, now: float, runners: dict[str, Runner]) -> None:
         """One cycle of the learning loop (mission.learning): images on the cadence, SIFT, refits, density."""
         with_camera = [n for n in runners if self._cameras is None or n in self._cameras.capture_with]
-        capturing = [n for n in with_camera if capture and runners[n].step == Step.FLYING
-                     and not self._is_busy(runners[n])]
+        capturing = [n for n in with_camera if runners[n].step == Step.FLYING and not self._is_busy(runners[n])]
         for line in self.learning.cycle(now, {n: runners[n].vehicle for n in with_camera}, capturing):
             self._event(Event(now, line, kind="learn"))
 

@@ -614,8 +614,11 @@ class MavlinkVehicle(LocalFrame, Vehicle):
         s = self.state()
         if not DESCENT.needed(s.altitude) or s.position is None or s.landed or not self._hold_setpoint():
             return
-        log.info("%s: descending in OFFBOARD from %.1f m, holding xy (at [%.2f, %.2f])", self._name, s.altitude,
-                 *s.position)
+        with self._lock:
+            ned, off = self._setpoint[0], self._offset()
+        held = s.position if ned is None or off is None else (ned[1] + off[0], ned[0] + off[1])
+        log.info("%s: descending in OFFBOARD from %.1f m at [%.2f, %.2f], holding xy [%.2f, %.2f]", self._name,
+                 s.altitude, *s.position, *held)
         with self._lock:
             start = self._altitude(self._z_target) if self._z_target is not None else s.altitude
         if not fly_descent(self.clock, DESCENT, start, self._aim_altitude, lambda: self.state().altitude,

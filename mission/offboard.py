@@ -26,6 +26,8 @@ import logging
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from mission.clock import Clock, MonotonicClock
 from mission.vehicle import Vehicle, VehicleError
 
@@ -90,6 +92,9 @@ class Runner:
     offboard_restarts: int = 0
     capture: str = "auto"  # mission.config.CAPTURE_MODES
     camera: bool | None = None  # the camera probe's answer (None: not probed)
+    #: region xy where it took off (read on the ground before arming): the supervisor flies it back there
+    #: before the landing (mission.supervisor, phase RETURNING)
+    home_xy: np.ndarray | None = None
 
     @property
     def name(self) -> str:
@@ -147,6 +152,9 @@ class Runner:
 
     def take_off(self) -> bool:
         """Arm and take off; the vehicle then holds position (PX4: AUTO.LOITER), step HOLDING."""
+        s = self.vehicle.state()
+        if s.position is not None and s.position_valid:
+            self.home_xy = np.array(s.position, dtype=float)
         self._to(Step.ARMING, "arming")
         try:
             self.vehicle.arm(self.timeouts.arm)

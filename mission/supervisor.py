@@ -57,6 +57,7 @@ neighbour heard).
 from __future__ import annotations
 
 import enum
+import math
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -156,6 +157,9 @@ class Observation:
         The shell is carrying out a step for it (a restart, a return home): skip it, keep clear of it.
     captures : int
         Images its camera has reported so far.
+    home : numpy.ndarray or None
+        (2,) where it took off (region frame): after the control phase the supervisor flies it back there
+        under the separation filter before the landing (None: it lands where it holds).
     """
 
     name: str
@@ -170,6 +174,7 @@ class Observation:
     ready: bool = True
     busy: bool = False
     captures: int = 0
+    home: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -263,13 +268,27 @@ class Tuning:
     min_vehicles : int
         Fewer own vehicles than this under control: outcome failed (2 for a fleet, 1 for an agent).
     measured_safety : bool
-        Filter at the lag-predicted measured positions too, and push references apart where measured
+        Filter at the lag-predicted measured positions too, and push setpoints apart where measured
         positions come closer than the separation (False: references only, for comparison).
     push_gain, push_slack : float
-        Reference push, m/s per metre of measured intrusion, where two measured (or lag-predicted)
+        Setpoint push, m/s per metre of measured intrusion, where two measured (or lag-predicted)
         positions come closer than the filter's separation less ``push_slack`` (the references sit at the
         full separation; the slack keeps the push off in ordinary tracking, so it does not hold off
         convergence).
+    push_return_s : float
+        Time constant with which a push's offset of the setpoint from the reference decays once the
+        intrusion is over (the references themselves are never pushed).
+    return_home : bool
+        After the control phase (any outcome), fly every held vehicle that has a ``home`` back over it,
+        under the separation filter, before the shell lands it (:meth:`Supervisor.step`, phase RETURNING).
+    home_tolerance_m : float
+        The return is over once every returning vehicle's reference is on its home and its measured
+        position within this of it, and it is still ...
+    home_settle_s, return_slack_s : float
+        ... or ``home_settle_s`` after the references arrived (a vehicle whose estimate sits off its
+        setpoint), or when the references have not moved for ``hold_s`` short of home (blocked by a
+        neighbour or the fence), or ``return_slack_s`` after the time the longest return takes at full
+        speed: then it lands where it is.
     """
 
     rate_hz: float = 20.0
@@ -291,6 +310,11 @@ class Tuning:
     measured_safety: bool = True
     push_gain: float = 1.5
     push_slack: float = 0.4
+    push_return_s: float = 2.0
+    return_home: bool = True
+    home_tolerance_m: float = 0.3
+    home_settle_s: float = 2.0
+    return_slack_s: float = 10.0
 
     @classmethod
     def from_config(cls, cfg: object, **kw: float) -> Tuning:
@@ -307,6 +331,7 @@ class Phase(enum.Enum):
     FLYING = "flying"
     SETTLING = "settling"  # holding after convergence, waiting for stillness
     CAPTURING = "capturing"
+    RETURNING = "returning"  # the outcome is known: flying the held vehicles back over their take-off points
     DONE = "done"
 
 
@@ -361,6 +386,8 @@ class Supervisor:
         self.reason = ""
         self.start: float | None = None
         self.refs: dict[str, np.ndarray] = {}
+        #: the measured-separation push: each vehicle's setpoint is its reference plus this offset
+        self._offsets: dict[str, np.ndarray] = {}
         self.gone: set[str] = set()
         self.held: list[str] = []
         #: vehicles that capture (``--capture``, from the camera probe); None: every vehicle held
@@ -382,6 +409,12 @@ class Supervisor:
         self.agreement = agreement
         self.decision: Any = None
         self._capture_at: float | None = None
+        self._homes: dict[str, np.ndarray] = {}
+        #: measured positions of the held vehicles when the outcome was decided (before any return home)
+        self.at_finish: dict[str, np.ndarray] = {}
+        self._return_start = 0.0
+        self._return_limit = 0.0
+        self._home_since: float | None = None
 
     # -- requests from the shell ---------------------------------------------------------
 
@@ -416,9 +449,14 @@ class Supervisor:
             if o.position is not None:
                 m = self._motion.setdefault(o.name, _Motion())
                 m.update(now, np.asarray(o.position, float), o.velocity, self.tuning.smooth_s)
+            if o.own and o.home is not None and o.name not in self._homes:
+                self._homes[o.name] = np.asarray(o.home, float).reshape(2).copy()
+        if self.phase is Phase.RETURNING:  # already on the way down: a stop request changes nothing
+            self._return(c, now, dt, obs)
+            return c
         if self._stop:
             return self._finish(c, now, Outcome.ABORTED, "interrupted", self._active(obs),
-                                "stop requested: holding and landing everyone", "WARN")
+                                "stop requested: holding and landing everyone", "WARN", obs)
         if self.phase is Phase.FLYING:
             self._fly(c, now, t, dt, obs)
         elif self.phase is Phase.SETTLING:
@@ -465,6 +503,10 @@ class Supervisor:
                     self._ref_hist.clear()
             else:
                 self._restarting.discard(n)
+        # a vehicle given up while it was being put back (held and landed by its runner, so no longer observed;
+        # or dropped) is no longer awaited: the convergence waits for restarts, and a stale one kept the rest
+        # from ever converging
+        self._restarting = {n for n in self._restarting if n in obs and obs[n].own and n not in self.gone}
 
     def _fleet_changed(self) -> None:
         self._ref_hist.clear()
@@ -477,6 +519,7 @@ class Supervisor:
         for n in list(self.refs):
             if n not in active:
                 del self.refs[n]
+                self._offsets.pop(n, None)
         for n in active:
             if n not in self.refs:
                 self.refs[n] = np.asarray(obs[n].position, float).copy()
@@ -497,11 +540,11 @@ class Supervisor:
             self._agree(c, now, obs)
         if len(active) < tu.min_vehicles:
             self._finish(c, now, Outcome.FAILED, f"only {len(active)} vehicle(s) left under control", active,
-                         None, "ERROR")
+                         None, "ERROR", obs)
             return
         if t > tu.timeout_s:
             self._finish(c, now, Outcome.TIMEOUT, "timeout", active,
-                         f"not converged within {tu.timeout_s:g} s: holding and landing (no capture)", "WARN")
+                         f"not converged within {tu.timeout_s:g} s: holding and landing (no capture)", "WARN", obs)
             return
         if agent:
             if neighbours:
@@ -509,7 +552,7 @@ class Supervisor:
                 self._silent_warned = False
             elif self._heard_at is None and t > tu.neighbour_wait_s:
                 self._finish(c, now, Outcome.FAILED, "heard no neighbour", active,
-                             f"heard no neighbour in {tu.neighbour_wait_s:g} s: not flying alone", "ERROR")
+                             f"heard no neighbour in {tu.neighbour_wait_s:g} s: not flying alone", "ERROR", obs)
                 return
             elif not self._silent_warned:
                 self._silent_warned = True
@@ -521,29 +564,7 @@ class Supervisor:
         c.positions = dict(zip(names, P))
         U_nom = np.asarray(self.controller(P), dtype=float) if (not agent or neighbours) and (
             self.decision is None or self.decision.stage > 0) else np.zeros((len(names), 2))
-        pred = {n: self._predicted(obs[n]) for n in names + obstacles}
-        U = np.zeros((len(active), 2))
-        push = self._push(active, names + obstacles, obs, pred) if tu.measured_safety else np.zeros((len(active), 2))
-        for i, n in enumerate(active):
-            others = []
-            for m in names + obstacles:
-                if m == n:
-                    continue
-                if m in self.refs:
-                    others.append(self.refs[m])
-                if m not in self.refs or tu.measured_safety:
-                    others.append(np.asarray(obs[m].position, float))
-                    others.append(pred[m])
-            points = [self.refs[n], pred[n]] if tu.measured_safety else [self.refs[n]]
-            U[i] = filter_points(points, U_nom[i], np.array(others).reshape(-1, 2), self.limits)
-            r = self.refs[n] + dt * (U[i] + push[i])
-            p = np.asarray(obs[n].position, float)
-            gap = r - p
-            d = float(np.linalg.norm(gap))
-            if d > tu.leash_m:
-                r = p + gap * (tu.leash_m / d)
-            self.refs[n] = r
-            c.setpoints[n] = Setpoint(r.copy(), U[i].copy())
+        U = self._move(c, active, names + obstacles, U_nom[: len(active)], obs, dt)
         speed = float(np.linalg.norm(U, axis=1).max()) if len(U) else 0.0
         c.speed = speed
         if now >= self._next_report:
@@ -570,6 +591,44 @@ class Supervisor:
         c.events.append(Event(now, f"converged after {t:.1f} s (references still for {tu.hold_s:g} s, every "
                                    f"vehicle still): holding", kind="converged"))
 
+    def _move(self, c: Commands, moving: list[str], everyone: list[str], U_nom: np.ndarray,
+              obs: dict[str, Observation], dt: float) -> np.ndarray:
+        """Advance the references of ``moving`` by their filtered nominal velocities ``U_nom`` (one row each)
+        against ``everyone`` else (references, measured and lag-predicted positions), with the measured push
+        and the leash; each gets its setpoint in ``c``.  Returns the filtered velocities."""
+        tu = self.tuning
+        pred = {n: self._predicted(obs[n]) for n in dict.fromkeys(moving + everyone)}
+        U = np.zeros((len(moving), 2))
+        push = self._push(moving, everyone, obs, pred) if tu.measured_safety else np.zeros((len(moving), 2))
+        decay = math.exp(-dt / tu.push_return_s)
+        for i, n in enumerate(moving):
+            others = []
+            for m in everyone:
+                if m == n:
+                    continue
+                if m in self.refs:
+                    others.append(self.refs[m])
+                if m not in self.refs or tu.measured_safety:
+                    others.append(np.asarray(obs[m].position, float))
+                    others.append(pred[m])
+            points = [self.refs[n], pred[n]] if tu.measured_safety else [self.refs[n]]
+            others_arr = np.array(others).reshape(-1, 2)
+            U[i] = filter_points(points, U_nom[i], others_arr, self.limits)
+            p = np.asarray(obs[n].position, float)
+            r = _leashed(self.refs[n] + dt * U[i], p, tu.leash_m)
+            self.refs[n] = r
+            # the push moves the setpoint, not the reference: pushed references stayed where the push left
+            # them once the wander was over (the refinement's gain decayed), above the grid's H_h at rest
+            off = self._offsets.get(n, np.zeros(2)) * decay
+            if push[i].any():
+                # ... and keeps clear of everyone else: unfiltered, a setpoint pushed away from one vehicle's
+                # wander was pushed into a third one's (nine vehicles packed on phi's peaks by a learned phi:
+                # 0.91 m apart against the filter's 1.8 m)
+                off = off + dt * filter_points([r + off], push[i], others_arr, self.limits)
+            self._offsets[n] = off = _leashed(r + off, p, tu.leash_m) - r
+            c.setpoints[n] = Setpoint(r + off, U[i].copy())
+        return U
+
     def _agree(self, c: Commands, now: float, obs: dict[str, Observation]) -> None:
         """Apply the fleet rule's decisions (:mod:`mission.agreement`) to the controller's stage."""
         d = self.decision = self.agreement.step(now, list(obs.values()))
@@ -593,13 +652,15 @@ class Supervisor:
 
     def _push(self, active: list[str], everyone: list[str], obs: dict[str, Observation],
               pred: dict[str, np.ndarray]) -> np.ndarray:
-        """Measured-separation feedback: move a reference away from anyone measured closer than the limit.
+        """Measured-separation feedback: move a setpoint away from anyone measured closer than the limit.
 
         The filter keeps the references (and the lag-predicted positions) apart, but a PX4 vehicle wanders
         off its reference with its velocity estimate's error (tenths of a metre within seconds); this pushes
-        the reference of a vehicle whose measured (or predicted) distance to another fell inside
-        ``min_separation - push_slack`` back out, at ``push_gain`` per metre of intrusion, so the autopilot's
-        position loop corrects the wander.  Not part of the coverage motion: the stillness test ignores it.
+        the setpoint of a vehicle whose measured (or predicted) distance to another fell inside
+        ``min_separation - push_slack`` away from its reference, at ``push_gain`` per metre of intrusion, so
+        the autopilot's position loop corrects the wander; the offset decays with ``push_return_s`` once the
+        intrusion is over.  Not part of the coverage motion: the references, which the law and the stillness
+        test see, are not moved by it.
         Measured on the PX4-like emulator (4 vehicles, 6 m square, d 1.8 m, 2 seeds): the smallest distance
         in flight went from 0.76 / 0.87 m without it to 1.05 / 1.16 m with a gain of 1.5.
         """
@@ -646,10 +707,21 @@ class Supervisor:
 
     def _settle(self, c: Commands, now: float, obs: dict[str, Observation]) -> None:
         tu = self.tuning
-        held = [n for n in self.held if n in obs and obs[n].heartbeat_age <= tu.heartbeat_loss_s
-                and (self.cameras is None or n in self.cameras)]
+        heard = [n for n in self.held if n in obs and obs[n].heartbeat_age <= tu.heartbeat_loss_s]
+        held = [n for n in heard if self.cameras is None or n in self.cameras]
+        if self._capture_at is not None and self.held and not held and self.cameras is not None:
+            # an agent without a camera still triggers at the agreed time (its geotag is the report), and waits
+            # for no camera's answer: PX4 SITL has none, two unanswered attempts cost 10 s
+            # (the held list, not the heard one: a shell that stalled reads its own heartbeat as stale a moment)
+            if now >= self._capture_at:
+                c.capture = list(self.held)
+                c.events.append(Event(now, f"agreed capture time: no camera on {', '.join(self.held)}, no image "
+                                           f"to wait for", kind="capture"))
+                self._finish(c, now, Outcome.CONVERGED, "converged", [], None, obs=obs)
+            return
         if self.held and not held and self.cameras is not None:
-            self._finish(c, now, Outcome.CONVERGED, "converged", [], "no vehicle with a camera: nothing to capture")
+            self._finish(c, now, Outcome.CONVERGED, "converged", [], "no vehicle with a camera: nothing to capture",
+                         obs=obs)
             return
         slow = True
         for n in held:
@@ -662,7 +734,8 @@ class Supervisor:
                 m.slow_since = now
         settled = slow and all(now - self._motion[n].slow_since >= tu.still_s for n in held)
         if not held:
-            self._finish(c, now, Outcome.CONVERGED, "converged", [], "no vehicle holding: nothing to capture")
+            self._finish(c, now, Outcome.CONVERGED, "converged", [], "no vehicle holding: nothing to capture",
+                         obs=obs)
             return
         if self._capture_at is not None:
             # the agreed time, the same for every agent: not this agent's own view of the stillness
@@ -685,7 +758,7 @@ class Supervisor:
         missing = [n for n, k in self._capture_base.items() if n in obs and obs[n].captures <= k]
         if not missing:
             c.events.append(Event(now, f"all {len(self._capture_base)} captures reported", kind="capture"))
-            self._finish(c, now, Outcome.CONVERGED, "converged", [], None)
+            self._finish(c, now, Outcome.CONVERGED, "converged", [], None, obs=obs)
             return
         if now < self._capture_deadline:
             return
@@ -696,7 +769,7 @@ class Supervisor:
             c.events.append(Event(now, f"no capture from {', '.join(missing)}: retrying once", "WARN", "capture"))
             return
         c.events.append(Event(now, f"still no capture from {', '.join(missing)}", "ERROR", "capture"))
-        self._finish(c, now, Outcome.CONVERGED, "converged", [], None)
+        self._finish(c, now, Outcome.CONVERGED, "converged", [], None, obs=obs)
 
     def _hold_at_references(self, c: Commands, names: Sequence[str]) -> None:
         """Hold ``names``, each at its reference with zero feed-forward (a setpoint in the same step).
@@ -710,17 +783,106 @@ class Supervisor:
         self.held = list(names)
         for n in names:
             if n in self.refs:
-                c.setpoints[n] = Setpoint(self.refs[n].copy(), np.zeros(2))
+                # where it was last sent: the reference plus the push's offset, if one is still on
+                c.setpoints[n] = Setpoint(self.refs[n] + self._offsets.get(n, np.zeros(2)), np.zeros(2))
 
     def _finish(self, c: Commands, now: float, outcome: Outcome, reason: str, hold: list[str],
-                text: str | None, level: str = "INFO") -> Commands:
+                text: str | None, level: str = "INFO", obs: dict[str, Observation] | None = None) -> Commands:
         self.phase = Phase.DONE
         self.outcome, self.reason = outcome, reason
         if self.converged_at is None and hold:
             self._hold_at_references(c, hold)
         c.outcome, c.reason = outcome, reason
         c.events.append(Event(now, text or reason, level, outcome.value))
+        if obs is not None:
+            self.at_finish = {n: np.asarray(obs[n].position, float).copy() for n in self.held
+                              if n in obs and obs[n].position is not None}
+            self._start_return(c, now, obs)
         return c
+
+    # -- back over the take-off points -------------------------------------------------------
+
+    def _returners(self, obs: dict[str, Observation]) -> list[str]:
+        """Held vehicles we command, heard, on our setpoints (OFFBOARD), with a reference and a home."""
+        # not judged by heartbeat age here: a shell that stalled a few seconds (PX4 agents on a machine at load
+        # 12) reads its own vehicle's heartbeat as stale for a step, and that vehicle would land where it held
+        return [n for n in self.held if n in obs and n in self.refs and n in self._homes and obs[n].own
+                and obs[n].offboard and obs[n].position is not None]
+
+    def _start_return(self, c: Commands, now: float, obs: dict[str, Observation]) -> None:
+        """After the outcome: fly the held vehicles back over their take-off points (phase RETURNING).
+
+        Why: the shells land each vehicle where it holds, and PX4's AUTO.LAND, which touches down, drifted
+        vehicles 0.6-0.9 m sideways on PX4 SITL (two at 0.82-0.88 m, against 1 m, in 2 of 36 flights); the
+        converged configuration keeps only the separation plus its margin, the take-off points are where the
+        fleet stood apart on the ground (3 m on the PX4 tests).  ARCHITECTURE.md, "Landing".
+        """
+        names = self._returners(obs) if self.tuning.return_home else []
+        if not names:
+            return
+        far = max(float(np.linalg.norm(self.refs[n] - self._homes[n])) for n in names)
+        self.phase = Phase.RETURNING
+        self._return_start = now
+        self._return_limit = far / self.limits.max_speed + self.tuning.return_slack_s
+        self._home_since = None
+        self._ref_hist.clear()
+        c.events.append(Event(now, f"returning {len(names)} vehicle(s) over their take-off points to land "
+                                   f"(furthest {far:.1f} m)", kind="returning"))
+
+    def _return(self, c: Commands, now: float, dt: float, obs: dict[str, Observation]) -> None:
+        """One step of the return: references towards home at up to the speed limit, through the same filter
+        and push as the coverage; over once home and still, settled, blocked or late (then land there)."""
+        tu = self.tuning
+        names = self._returners(obs)
+        others = [n for n, o in obs.items() if n not in names and o.position is not None
+                  and o.heartbeat_age <= tu.heartbeat_loss_s and ((o.altitude or 0.0) > AIRBORNE_M or o.offboard)]
+        U_nom = np.zeros((len(names), 2))
+        for i, n in enumerate(names):
+            # u = k (home - r), at most the speed limit: straight home, slowing over the last metre
+            u = self._homes[n] - self.refs[n]
+            d = float(np.linalg.norm(u))
+            U_nom[i] = u * min(1.0, self.limits.max_speed / max(d, 1e-12))
+        U = self._move(c, names, names + others, U_nom, obs, dt)
+        for i, n in enumerate(names):  # land on the reference: within a step of home, snap onto it
+            if float(np.linalg.norm(self.refs[n] - self._homes[n])) < dt * self.limits.max_speed + 1e-9 and \
+                    float(np.linalg.norm(U[i])) > 0.0:
+                self.refs[n] = self._homes[n].copy()
+                c.setpoints[n] = Setpoint(self.refs[n].copy(), np.zeros(2))
+        refs_home = all(float(np.linalg.norm(self.refs[n] - self._homes[n])) < 1e-6 for n in names)
+        if refs_home and self._home_since is None:
+            self._home_since = now
+        fresh = [n for n in names if obs[n].heartbeat_age <= tu.heartbeat_loss_s]  # what is measured now
+        over = ""
+        if not names:
+            over = "no vehicle left to return"
+        elif refs_home and fresh and all(float(np.linalg.norm(np.asarray(obs[n].position) - self._homes[n]))
+                                         <= tu.home_tolerance_m
+                                         and float(np.linalg.norm(self._motion[n].v)) < tu.still_speed
+                                         for n in fresh):
+            over = "over the take-off points"
+        elif refs_home and now - self._home_since >= tu.home_settle_s:
+            over = f"references on the take-off points for {tu.home_settle_s:g} s"
+        elif not refs_home and self._refs_still(now, names):
+            over = "blocked short of a take-off point: landing where it holds"
+        elif now - self._return_start > self._return_limit:
+            over = f"not back in {self._return_limit:.0f} s: landing where it holds"
+        if over:
+            for n in names:
+                c.setpoints[n] = Setpoint(self.refs[n].copy(), np.zeros(2))
+            self.phase = Phase.DONE
+            c.outcome, c.reason = self.outcome, self.reason
+            off = max((float(np.linalg.norm(np.asarray(obs[n].position, float) - self._homes[n])) for n in names),
+                      default=0.0)
+            c.events.append(Event(now, f"return: {over} after {now - self._return_start:.1f} s (measured at most "
+                                       f"{off:.2f} m off a take-off point)",
+                                  "INFO" if over.startswith(("over", "ref", "no")) else "WARN", "returning"))
+
+
+def _leashed(r: np.ndarray, p: np.ndarray, leash: float) -> np.ndarray:
+    """``r`` moved towards ``p`` until it is at most ``leash`` away."""
+    gap = r - p
+    d = float(np.linalg.norm(gap))
+    return p + gap * (leash / d) if d > leash else r
 
 
 class Pacer:

@@ -24,10 +24,12 @@ from flying import fast_mission, fast_mission_file, fly_centralised  # noqa: E40
 from mavproxy import MavProxy  # noqa: E402
 
 
-def mission_file(path: Path, timeout_s: float) -> str:
-    """The flight tests' 6 m phi1 mission as a file, with its convergence timeout."""
+def mission_file(path: Path, timeout_s: float, altitude: float | None = None) -> str:
+    """The flight tests' 6 m phi1 mission as a file, with its convergence timeout (and altitude, if given)."""
     p = fast_mission_file(path)
     text = re.sub(r"timeout_s = [0-9.]+", f"timeout_s = {timeout_s}", Path(p).read_text())
+    if altitude is not None:
+        text = re.sub(r"altitude = [0-9.]+", f"altitude = {altitude}", text)
     Path(p).write_text(text)
     return p
 
@@ -43,17 +45,19 @@ class AgentsRun:
 
 
 def run_agents(masters: list[int], sysids: list[int], origin: str, timeout_s: float, *, kill: int | None = None,
-               kill_after: str = "refining H_h", kill_delay_s: float = 2.0, mavproxy=None) -> AgentsRun:
+               kill_after: str = "refining H_h", kill_delay_s: float = 2.0, mavproxy=None,
+               altitude: float | None = None) -> AgentsRun:
     """``covphoto agent`` processes, one per vehicle (``sysids``), over a MAVProxy routing ``masters``.
 
     ``kill``: index of an agent SIGKILLed (by PID) ``kill_delay_s`` after another agent logs ``kill_after``.
     ``mavproxy``: the test fixture's factory (stops it by PID); default a MavProxy stopped here.
+    ``altitude``: the mission's flight altitude instead of the fast missions' 1 m.
     """
     import sim
 
     n = len(sysids)
     work = Path(tempfile.mkdtemp(prefix="covphoto-agents-"))
-    mission = mission_file(work / "mission.toml", timeout_s)
+    mission = mission_file(work / "mission.toml", timeout_s, altitude)
     ports = sim.free_udp_ports(n)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     t0 = time.monotonic()

@@ -46,7 +46,12 @@ def flight(n: int, seed: int):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("n", [pytest.param(6, marks=[pytest.mark.agents6, pytest.mark.extended]), 3])
+# six agents in the default run, on the worker that flies the PX4 fleets, one fleet after another
+# (tests/conftest.py): in a fresh-clone CI rehearsal run in one process, as its first test, they once agreed on
+# two capture slots 7.8 s apart; now they never share the cores with a PX4 fleet.  Three agents: extended (50 s,
+# the same property with fewer neighbours).
+@pytest.mark.parametrize("n", [pytest.param(6, marks=pytest.mark.agents6),
+                               pytest.param(3, marks=pytest.mark.extended)])
 def test_agents_over_mavproxy_reach_the_centralised_h_h(n, mavproxy, monkeypatch):
     cfg, layout, kw = flight(n, seed=1)
     run = fly_agents(cfg, layout, TIMEOUT_S, sim_kw=kw, mavproxy=mavproxy)
@@ -63,7 +68,6 @@ def test_agents_over_mavproxy_reach_the_centralised_h_h(n, mavproxy, monkeypatch
 
 @pytest.mark.slow
 @pytest.mark.agents6
-@pytest.mark.extended
 def test_five_agents_recover_when_one_is_killed(mavproxy):
     cfg, layout, kw = flight(6, seed=1)
     run = fly_agents(cfg, layout, TIMEOUT_S, sim_kw=kw, mavproxy=mavproxy, kill=2)

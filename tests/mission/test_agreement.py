@@ -253,8 +253,12 @@ class _AgentGoTo:
         self.stage = 1
 
 
-def test_two_agent_supervisors_agree_on_the_stages_and_capture_together():
-    """Two supervisors, one vehicle each, hearing each other's vehicle only: the agent's shell logic."""
+@pytest.mark.parametrize("camera", [True, False])
+def test_two_agent_supervisors_agree_on_the_stages_and_capture_together(camera):
+    """Two supervisors, one vehicle each, hearing each other's vehicle only: the agent's shell logic.
+
+    Without a camera (PX4 SITL) each still captures at the agreed time and ends there: no wait for an image
+    (two unanswered attempts cost 10 s of hover per flight)."""
     from mission.safety import SafetyLimits, fence_from_vertices
     from mission.supervisor import Supervisor, Tuning
 
@@ -267,7 +271,11 @@ def test_two_agent_supervisors_agree_on_the_stages_and_capture_together():
     mode = {n: "OFFBOARD" for n in names}
     sups = [Supervisor(_AgentGoTo(targets[k]), lim, Tuning(rate_hz=RATE, min_vehicles=1),
                        Agreement(TUNING, utc_offset=1e9 + 0.013 * k)) for k in range(2)]
+    if not camera:
+        for sup in sups:
+            sup.cameras = set()
     captured: dict[str, float] = {}
+    ended: dict[str, float] = {}
     stages: dict[str, list[int]] = {n: [] for n in names}
     t, prev, vel = 0.0, p.copy(), np.zeros((2, 2))
     while t < 120 and not all(s.done for s in sups):
@@ -283,6 +291,8 @@ def test_two_agent_supervisors_agree_on_the_stages_and_capture_together():
                 mode[n] = "AUTO.LOITER"
             if n in c.capture and n not in captured:
                 captured[n] = t
+            if c.outcome is not None and n not in ended:
+                ended[n] = t
             if not stages[n] or stages[n][-1] != sup.controller.stage:
                 stages[n].append(sup.controller.stage)
         vel, prev = (p - prev) * RATE, p.copy()  # what the vehicles report: their measured velocity
@@ -290,5 +300,9 @@ def test_two_agent_supervisors_agree_on_the_stages_and_capture_together():
     assert all(s.outcome.value == "converged" for s in sups), [s.reason for s in sups]
     assert stages == {"sys1": [1, 2], "sys2": [1, 2]}
     assert abs(captured["sys1"] - captured["sys2"]) <= TUNING.grid_s + 1 / RATE
+    if not camera:
+        assert ended == captured  # the control phase ends with the agreed trigger
+    else:
+        assert all(ended[n] > captured[n] for n in names)  # it waits for the image
     # each ended at its second stage's target: the refinement ran to the end on both
     assert np.linalg.norm(p[0] - targets[0][1]) < 0.05 and np.linalg.norm(p[1] - targets[1][1]) < 0.05

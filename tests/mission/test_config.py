@@ -97,6 +97,18 @@ def test_cli_reports_the_bad_field_with_status_2(tmp_path, capsys):
     assert len(err) == 1 and "safety.min_separation" in err[0]
 
 
+@pytest.mark.parametrize("args,word", [
+    (["--sim", "2", "--sim-param", "NOT_A_PARAM=1"], "NOT_A_PARAM"),
+    (["--sim", "2", "--sim-param", "MPC_TKO_SPEED"], "--sim-param"),
+    (["--sim", "2", "--sim-param", "MIS_TAKEOFF_ALT=-2"], "MIS_TAKEOFF_ALT"),
+    (["--sim-param", "MPC_TKO_SPEED=3"], "--sim-param needs --sim"),
+])
+def test_fly_sim_param_is_checked_before_anything_starts(args, word, capsys):
+    assert main(["fly", *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and word in err[0], err
+
+
 def test_urls_and_frames():
     assert pymavlink_device("udpin://0.0.0.0:14540") == ("udpin:0.0.0.0:14540", 57600)
     assert pymavlink_device("udp://:14541") == ("udpin:0.0.0.0:14541", 57600)

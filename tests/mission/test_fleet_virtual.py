@@ -3,8 +3,9 @@
 Each test flies a whole mission (connect, pre-arm wait, take-off, OFFBOARD together, control, hold,
 capture, land) against the PX4-like emulator in memory (``virtual_fleet.fly_virtual``): no sockets, no
 sleeps, so the fault fires at a set moment of the flight however loaded the machine is.  What is about
-real time (the setpoint stream under a stalled controller, SIGINT to the process, the Quick start
-command over UDP) is flown in real time in ``test_fly_sim.py`` and ``tests/photo/test_fly_images.py``.
+real time (the setpoint stream under a stalled controller, SIGINT to the process over UDP) is flown in
+real time in ``test_fly_sim.py``.  The Quick start command and ``--density learn`` run the console script's
+own code on virtual time too (``virtual_fleet.virtual_cli``, ``tests/photo/``).
 """
 
 from __future__ import annotations
@@ -86,6 +87,8 @@ def test_low_battery_sends_that_vehicle_home_and_the_rest_carry_on(monkeypatch):
 
 
 def test_vehicle_that_leaves_offboard_is_put_back_once_then_held_and_landed(monkeypatch):
+    # the vehicle's story, and the two left converge without it: they never did (to the 90 s timeout) while the
+    # supervisor still awaited the restart of the vehicle it had given up
     cfg = fast_mission()
     layout = sim_layout(cfg, 3, seed=4)
     # a 1.6 s link cut: PX4 leaves OFFBOARD after COM_OF_LOSS_T = 1 s, the heartbeat gap stays under 3 s
@@ -99,6 +102,7 @@ def test_vehicle_that_leaves_offboard_is_put_back_once_then_held_and_landed(monk
     modes = [m for _, m in fleet.vehicles[0].mode_log]
     assert modes.count("OFFBOARD") == 2 and "AUTO.LAND" in modes
     assert all(v["landed"] for v in result.vehicles.values())
+    assert result.converged and sorted(result.active) == ["sys2", "sys3"], result.reason
 
 
 def test_timeout_is_not_converged_holds_and_lands_everyone(monkeypatch, tmp_path):

@@ -23,6 +23,7 @@ from covphoto import Coverage, GaussianMixture, Region, grid_configuration
 
 sys.path.insert(0, str(Path(__file__).parent))
 from flying import FAST, PHI1_6M, SQUARE_6M, fast_mission, fast_mission_file, fly_centralised, fly_decentralised  # noqa: E402,E501
+from virtual_fleet import warm_kernels  # noqa: E402
 
 from covphoto.cli import main  # noqa: E402
 from mission.fly import sim_layout  # noqa: E402
@@ -127,11 +128,21 @@ def test_killed_vehicle_is_dropped_and_the_rest_converge_and_capture(capsys, mis
     assert out["costs"]["H_h"] < grid_H_h(4)
 
 
+#: Quicker take-off, landing and disarm than PX4's defaults, for flights whose property is not about them
+#: (the lag, the estimate, the moving home, the pre-flight checks and the failsafes stay PX4-like).
+QUICK = {"COM_DISARM_LAND": 0.5, "COM_SPOOLUP_TIME": 0.2, "MPC_TKO_SPEED": 3.0, "MPC_LAND_SPEED": 2.0,
+         "MPC_TKO_RAMP_T": 1.0, "MPC_LAND_CRWL": 2.0}
+
+
 @pytest.mark.slow
 def test_sigint_holds_and_lands_everyone(tmp_path):
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env = dict(os.environ, PYTHONUNBUFFERED="1", COVPHOTO_RUNS_DIR=str(tmp_path / "runs"))
+    # the signal, the hold and the landing are the test: the cameras image a placeholder (no capture is
+    # taken) and the vehicles climb and land quicker than PX4's defaults (--sim-param)
+    quick = [a for k, v in QUICK.items() for a in ("--sim-param", f"{k}={v:g}")]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "covphoto.cli", "fly", fast_mission_file(tmp_path / "m.toml"), "--sim", "2", "--json"],
+        [sys.executable, "-m", "covphoto.cli", "fly", fast_mission_file(tmp_path / "m.toml"), "--sim", "2", "--json",
+         "--world", "placeholder", *quick],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     deadline = time.monotonic() + 60
     seen = ""
@@ -196,15 +207,18 @@ def test_setpoint_stream_never_pauses_when_the_controller_is_slow():
     from mission.config import build_coverage
     from mission.controller import FleetController
 
-    # 10 s of control with a stall every fifth step is the test (convergence is test_fleet_virtual's); the
-    # timeout then holds and lands everyone, as convergence would
-    cfg = fast_mission(controller="paper", converge_timeout_s=10.0)
+    # 6 s of control with a stall every fifth step (at 20 Hz: about eight 0.5 s stalls) is the test
+    # (convergence is test_fleet_virtual's); the timeout then holds and lands everyone, as convergence would
+    cfg = fast_mission(controller="paper", converge_timeout_s=6.0)
     layout = sim_layout(cfg, 3, seed=2)
-    slow = SlowController(FleetController(build_coverage(cfg), cfg.gain, cfg.max_speed, "paper"))
-    # quicker pre-flight checks, take-off and landing than PX4's: only the wait is saved
-    quick = {"COM_DISARM_LAND": 0.5, "MPC_TKO_SPEED": 3.0, "MPC_LAND_SPEED": 2.0, "MPC_TKO_RAMP_T": 1.0,
-             "MPC_LAND_CRWL": 2.0}
-    result, fleet = fly_centralised(cfg, layout, controller=slow, sim_kw={"params": quick, "prearm_delay": 0.5})
+    coverage = build_coverage(cfg)
+    # compiled before the flight (the console script loads the kernels from numba's cache): a first step that
+    # compiles for seconds would take a stall of its own out of the 6 s
+    warm_kernels(cfg, coverage, layout)
+    slow = SlowController(FleetController(coverage, cfg.gain, cfg.max_speed, "paper"))
+    # quicker pre-flight checks, take-off, land detector and landing than PX4's: only the wait is saved
+    sim_kw = {"params": QUICK, "prearm_delay": 0.5, "land_detect_s": 0.5}
+    result, fleet = fly_centralised(cfg, layout, controller=slow, sim_kw=sim_kw)
     assert slow.stalled >= 5
     assert result.outcome in (Outcome.TIMEOUT, Outcome.CONVERGED) and result.flight_s >= 5.0
     assert result.max_stream_gap_s < 0.2

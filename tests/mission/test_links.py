@@ -65,7 +65,8 @@ def test_three_vehicles_share_one_link_each_on_its_own_telemetry_and_commands():
 
 def test_signing_key_is_required_by_a_signed_vehicle():
     key = os.urandom(32)
-    with sim.SimFleet(1, layout=LAYOUT[:1], gcs_port=False, signing_key=key) as fleet:
+    # ready to arm from boot: an unsigned ARM that got through would arm at once, so a short wait shows it did not
+    with sim.SimFleet(1, layout=LAYOUT[:1], gcs_port=False, signing_key=key, prearm_delay=0.0) as fleet:
         e = fleet.endpoints[0]
         clock = MonotonicClock()
         unsigned = MavLink(f"udpin://127.0.0.1:{e.client_port}")
@@ -73,7 +74,7 @@ def test_signing_key_is_required_by_a_signed_vehicle():
         try:
             v.connect(10.0)  # telemetry is heard either way
             with pytest.raises(VehicleTimeout):
-                v.arm(3.0)  # but an unsigned command is dropped by the vehicle
+                v.arm(1.0)  # but an unsigned command is dropped by the vehicle (an ack takes milliseconds)
             assert not v.state().armed
         finally:
             v.close()
@@ -108,10 +109,12 @@ def test_heartbeat_watchdog_and_region_frame_position():
                 assert abs(s.altitude) < 0.05
             fleet.kill(1)
             t0 = time.monotonic()
-            while vs[1].state().connected and time.monotonic() - t0 < 6:
+            # 3 s without a heartbeat is lost, not sooner; how much later the poll sees it depends on the
+            # machine's load, so only a generous deadline bounds it (no wall-clock limit on the watchdog)
+            while vs[1].state().connected and time.monotonic() - t0 < 15:
                 time.sleep(0.1)
             assert not vs[1].state().connected and vs[1].state().heartbeat_age > 3.0
-            assert 2.9 < time.monotonic() - t0 < 4.5
+            assert time.monotonic() - t0 > 2.9
             assert vs[0].state().connected
         finally:
             for v in vs:

@@ -3,15 +3,15 @@ hold, the frame tied once through GPS_GLOBAL_ORIGIN, arming as PX4 wants it, the
 
 The same behaviour is checked on real PX4 SITL in ``tests/px4/``; here the emulator (every fidelity feature
 on: velocity lag, estimator noise, a moving HOME_POSITION, ARM rejected for 3 s after boot) stands in.  The
-pymavlink backend's flight runs on virtual time (``virtual_fleet``: the emulator's memory transport); MAVSDK's
-over UDP in real time, as mavsdk_server is a real process.
+pymavlink backend's flight, its camera probe, the lost vehicle and the refused take-off run on virtual time
+(``virtual_fleet``: the emulator's memory transport); MAVSDK's flight and camera probe over UDP in real time, as
+mavsdk_server is a real process.
 """
 
 from __future__ import annotations
 
 import contextlib
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -25,9 +25,11 @@ from mission.offboard import camera_plan
 from mission.vehicle import GeoPoint, Phase
 
 sys.path.insert(0, str(Path(__file__).parent))
-from virtual_fleet import virtual_vehicles  # noqa: E402
+from virtual_fleet import fly_virtual, virtual_vehicles  # noqa: E402
 
 LAYOUT = np.array([[0.5, 0.5], [2.0, 0.5]])
+QUICK = {"COM_DISARM_LAND": 0.5, "COM_SPOOLUP_TIME": 0.2, "MPC_TKO_SPEED": 3.0, "MPC_LAND_SPEED": 2.0,
+         "MPC_TKO_RAMP_T": 1.0, "MPC_LAND_CRWL": 2.0}
 
 
 def _open(fleet, backend: str):
@@ -81,7 +83,9 @@ def _one_vehicle(backend: str, monkeypatch):
         with virtual_vehicles(LAYOUT[:1], monkeypatch) as ((v,), _, clock):
             yield v, clock
         return
-    with sim.SimFleet(1, layout=LAYOUT[:1], gcs_port=False) as fleet:
+    # spool-up, take-off, landing, land detector and the disarm after it quicker than PX4's (only the wait is
+    # saved: the lag, the estimate, the moving home and the ARM rejection after boot stay PX4-like)
+    with sim.SimFleet(1, layout=LAYOUT[:1], gcs_port=False, params=QUICK, land_detect_s=0.5) as fleet:
         (v,), close = _open(fleet, backend)
         try:
             yield v, v.clock
@@ -106,7 +110,7 @@ def test_position_setpoints_hold_position_and_altitude_on_a_lagging_vehicle(back
         v.start_velocity_control(10.0)
         start = v.state().position
         target = start + np.array([0.8, 0.6])  # 1 m away; zero feed-forward: only the position moves it
-        seen = _fly_for(v, clock, 8.0, position=target)
+        seen = _fly_for(v, clock, 6.0, position=target)  # there in about 3 s (PX4's lag), then 3 s of hold
         end = seen[-1]
         assert end.mode == "OFFBOARD"
         # the emulator's hold wanders like PX4's (EKF error): near the target, not on it
@@ -121,32 +125,40 @@ def test_position_setpoints_hold_position_and_altitude_on_a_lagging_vehicle(back
         assert v.state().landed and abs(v.state().altitude) < 0.2
 
 
+def _probe_cameras(vs) -> None:
+    for v in vs:
+        v.connect(15.0)
+    found = [v.has_camera(3.0) for v in vs]
+    assert found == [True, False]
+    assert [v.state().camera for v in vs] == [True, False]
+
+
 @pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
-def test_camera_probe_finds_the_camera_and_sends_nothing_where_there_is_none(backend):
-    with sim.SimFleet(2, layout=LAYOUT, gcs_port=False, camera=[True, False]) as fleet:
-        vs, close = _open(fleet, backend)
-        try:
-            for v in vs:
-                v.connect(15.0)
-            found = [v.has_camera(3.0) for v in vs]
-            assert found == [True, False]
-            assert [v.state().camera for v in vs] == [True, False]
-            if backend == "pymavlink":
-                sent = []
-                link = vs[1].link
-                real_send = link.send
+def test_camera_probe_finds_the_camera_and_sends_nothing_where_there_is_none(backend, monkeypatch):
+    if backend == "pymavlink":
+        # the backend's probe is logic: on virtual time (the 3 s the camera-less vehicle is asked pass at once)
+        with virtual_vehicles(LAYOUT, monkeypatch, sim_kw={"camera": [True, False]}) as (vs, _, _):
+            _probe_cameras(vs)
+            sent = []
+            link = vs[1].link
+            real_send = link.send
 
-                def spy(msg):
-                    if msg.get_type() == "COMMAND_LONG" and msg.target_component == CAMERA_COMPONENT:
-                        sent.append(msg)
-                    real_send(msg)
+            def spy(msg):
+                if msg.get_type() == "COMMAND_LONG" and msg.target_component == CAMERA_COMPONENT:
+                    sent.append(msg)
+                real_send(msg)
 
-                link.send = spy
-                for _ in range(5):
-                    vs[1].trigger_capture()
-                assert sent == []  # no retry storm at a camera that is not there
-        finally:
-            close()
+            link.send = spy
+            for _ in range(5):
+                vs[1].trigger_capture()
+            assert sent == []  # no retry storm at a camera that is not there
+    else:
+        with sim.SimFleet(2, layout=LAYOUT, gcs_port=False, camera=[True, False]) as fleet:
+            vs, close = _open(fleet, backend)
+            try:
+                _probe_cameras(vs)
+            finally:
+                close()
     plan = camera_plan({"sys1": True, "sys2": False}, "auto")
     assert plan.capture_with == ("sys1",) and plan.without == ("sys2",) and "sys2" in plan.warning
     assert not plan.refuse
@@ -155,42 +167,31 @@ def test_camera_probe_finds_the_camera_and_sends_nothing_where_there_is_none(bac
     assert camera_plan({"sys1": True}, "none").capture_with == ()
 
 
-def test_a_killed_vehicle_is_reported_lost_not_armed_and_flying():
-    with sim.SimFleet(2, layout=LAYOUT, gcs_port=False) as fleet:
-        vs, close = _open(fleet, "pymavlink")
-        try:
-            for v in vs:
-                v.connect(15.0)
-            assert not vs[1].state().lost
-            fleet.kill(1)
-            t0 = time.monotonic()
-            while vs[1].state().connected and time.monotonic() - t0 < 6:
-                time.sleep(0.1)
-            s = vs[1].state()
-            assert s.lost and s.phase == Phase.LOST
-            summary = s.summary()
-            assert summary["lost"] and summary["phase"] == "lost"
-            assert summary["armed"] is None and summary["landed"] is None
-            assert not vs[0].state().lost and vs[0].state().summary()["landed"] is True
-        finally:
-            close()
+def test_a_killed_vehicle_is_reported_lost_not_armed_and_flying(monkeypatch):
+    # on virtual time: the 3 s without a heartbeat pass in a moment (the heartbeat watchdog on real time
+    # and UDP is test_links.py's)
+    with virtual_vehicles(LAYOUT, monkeypatch) as (vs, fleet, clock):
+        for v in vs:
+            v.connect(15.0)
+        assert not vs[1].state().lost
+        fleet.kill(1)
+        t0 = clock.now()
+        while vs[1].state().connected and clock.now() - t0 < 6:
+            clock.sleep(0.1)
+        s = vs[1].state()
+        assert s.lost and s.phase == Phase.LOST
+        summary = s.summary()
+        assert summary["lost"] and summary["phase"] == "lost"
+        assert summary["armed"] is None and summary["landed"] is None
+        assert not vs[0].state().lost and vs[0].state().summary()["landed"] is True
 
 
-def test_capture_mavlink_refuses_to_take_off_when_a_vehicle_has_no_camera():
-    from mission.backends import open_vehicles
-    from mission.config import VehicleConfig, build_coverage, default_mission
-    from mission.fleet import Fleet
+def test_capture_mavlink_refuses_to_take_off_when_a_vehicle_has_no_camera(monkeypatch):
+    from mission.config import default_mission
 
-    with sim.SimFleet(2, layout=LAYOUT, gcs_port=False, camera=[True, False]) as fleet:
-        vcs = tuple(VehicleConfig(f"udpin://127.0.0.1:{e.client_port}", e.sysid) for e in fleet.endpoints)
-        cfg = default_mission().with_overrides(vehicles=vcs, origin=GeoPoint(*fleet.home), capture="mavlink",
-                                               vertices=np.array([[0, 0], [3, 0], [3, 2], [0, 2]]))
-        clock = MonotonicClock()
-        vehicles, close = open_vehicles(cfg, clock)
-        try:
-            result = Fleet(vehicles, cfg, build_coverage(cfg), clock=clock).run()
-        finally:
-            close()
+    cfg = default_mission().with_overrides(capture="mavlink", vertices=np.array([[0, 0], [3, 0], [3, 2], [0, 2]]))
+    # the real Fleet and backend on virtual time (virtual_fleet.fly_virtual), the emulator in memory
+    result, _, _ = fly_virtual(cfg, LAYOUT, monkeypatch, sim_kw={"camera": [True, False]})
     assert not result.converged
     assert "no MAVLink camera on sys2" in result.reason
     for v in result.vehicles.values():

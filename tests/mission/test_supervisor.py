@@ -73,6 +73,7 @@ class Plant:
         self.has_camera = {n: True for n in self.names}
         self.pending: list[tuple[float, str]] = []
         self.brake_s = 1.5  # AUTO.LOITER's stop point, seconds of the velocity ahead (PX4 SITL: 1.8 m -> 1.44 m)
+        self.homes: np.ndarray | None = None  # take-off points (None: the shell gives none, no return)
 
     def apply(self, c, now: float) -> None:
         for n, sp in c.setpoints.items():
@@ -107,7 +108,8 @@ class Plant:
             age = now - self.silent[n] if n in self.silent else 0.02
             out.append(Observation(
                 n, self.p[i] + self.rng.normal(0.0, self.pos_noise, 2), self.v[i] + self.rng.normal(0.0, self.vel_noise, 2),
-                2.0, self.mode[n], self.mode[n] == "OFFBOARD", age, captures=self.captures[n]))
+                2.0, self.mode[n], self.mode[n] == "OFFBOARD", age, captures=self.captures[n],
+                home=None if self.homes is None else self.homes[i]))
         return out
 
 
@@ -238,6 +240,38 @@ def test_lagging_vehicles_keep_their_separation_on_measured_state():
     assert min(closest) >= d_min - 0.1, min(closest)
 
 
+def test_the_push_away_from_a_wandering_vehicle_does_not_push_a_setpoint_into_a_third_one():
+    """Root cause of the learned-phi flights' closeness (emulator, nine vehicles packed on phi's peaks): the
+    measured-separation push moved references outside the filter, so a reference pushed away from one vehicle's
+    wander was pushed into its other neighbour's reference (references 0.91 m apart against the filter's 1.8 m).
+    The push now moves the setpoint (reference plus offset), filtered the same way.
+
+    Three vehicles in a row, references d_min apart; the middle one is measured 0.5 m off its reference towards
+    the first (its wander), so the push moves its setpoint away from the first, towards the third."""
+    d_min = 1.8
+    refs = {"a": np.array([1.0, 3.0]), "b": np.array([1.0 + d_min, 3.0]), "c": np.array([1.0 + 2 * d_min, 3.0])}
+    measured = dict(refs, b=refs["b"] - [0.5, 0.0])
+
+    def run(names):
+        sup = Supervisor(GoTo([refs[n] for n in names]), limits(d_min), Tuning(rate_hz=RATE, timeout_s=60))
+        moved = []
+        for k in range(int(4 * RATE)):  # one second on the references, then the wander, which stays
+            obs = [Observation(n, (measured[n] if k >= RATE else refs[n]).copy(), np.zeros(2), 1.0) for n in names]
+            c = sup.step(k / RATE, obs)
+            if set(c.setpoints) != set(names):
+                continue
+            R = np.array([c.setpoints[n].position for n in names])
+            moved.append((float(min(np.linalg.norm(R[i] - R[j]) for i in range(len(R)) for j in range(i))),
+                          float(c.setpoints["b"].position[0] - refs["b"][0])))
+        return moved
+
+    three = run(["a", "b", "c"])
+    assert len(three) > 2 * RATE
+    assert min(d for d, _ in three) >= d_min - 1e-6, min(three)  # old code: 0.90 m
+    two = run(["a", "b"])  # with room on the far side, the push still moves the setpoint away from the wander
+    assert two[-1][1] > 0.2, two[-1]
+
+
 def test_a_stop_mid_motion_holds_each_vehicle_at_its_reference_not_where_its_momentum_takes_it():
     """Root cause (PX4 SITL, SIGINT while the fleet spread out): told to hold where they were, two vehicles
     1.8 m apart braked into each other to 1.44 m (AUTO.LOITER's stop point lies ahead of a moving vehicle).
@@ -353,3 +387,31 @@ def test_agent_with_nothing_on_the_link_says_so_in_one_line(capfd, monkeypatch):
         assert res["outcome"] == "failed" and "not connected" in res["reason"]
     else:
         assert f"system 1 not heard on udpin://127.0.0.1:{port}" in err
+
+
+def test_a_push_moves_the_setpoint_not_the_coverage_reference_and_gives_it_back_once_clear():
+    """Root cause (issue 11, PX4-like emulator, 3 vehicles): the measured-separation push moved the references
+    themselves; once the wander that set it off was over nothing brought them back (the refinement's gain
+    had decayed), and the fleet came to rest above the grid's H_h (1612 -> 2189 in one flight)."""
+    d_min = 1.8
+    starts = np.array([[2.0, 3.0], [4.0, 3.0]])
+    plant = Plant(starts, pos_noise=0.0, vel_noise=0.0)
+    # a law that has stopped (the refinement's decayed gain), in stages, so the mission runs on for a while
+    sup = Supervisor(GoTo(starts, gain=1e-9, stages=6), limits(d_min), Tuning(rate_hz=RATE))
+    gaps = []
+
+    def script(t, s, p):
+        if abs(t - 0.5) < 1e-9:  # a wander: sys2 0.8 m towards sys1, measured 1.2 m apart (push below 1.4 m)
+            p.p[1] -= [0.8, 0.0]
+        gaps.append(np.linalg.norm(p.ref[0] - p.ref[1]))
+
+    log = fly(sup, plant, seconds=60, script=script)
+    assert sup.outcome is Outcome.CONVERGED
+    pushed = max(gaps)
+    assert pushed > 2.1, pushed  # the setpoints were pushed apart
+    for n, p in zip(plant.names, starts):  # ... the references never were
+        assert np.allclose(sup.refs[n], p, atol=1e-6), (n, sup.refs[n])
+    flying = [c for _, c in log if c.setpoints and not c.hold]
+    last = flying[-1].setpoints
+    for n, p in zip(plant.names, starts):  # ... and the setpoints came back to them
+        assert np.linalg.norm(last[n].position - p) < 0.02, (n, last[n].position)

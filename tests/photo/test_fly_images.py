@@ -4,17 +4,24 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from pathlib import Path
 
 import cv2
 import pytest
 
-from covphoto.cli import main
+sys.path.insert(0, str(Path(__file__).parents[1] / "mission"))
+from virtual_fleet import virtual_cli  # noqa: E402
+
+from covphoto.cli import main  # noqa: E402
 
 
 @pytest.mark.slow
-def test_fly_sim_images_land_in_the_runs_folder_and_reconstruct(capsys):
-    # the Quick start command itself: the default mission, its world, the paper's 800 px camera
+def test_fly_sim_images_land_in_the_runs_folder_and_reconstruct(capsys, monkeypatch):
+    # the Quick start command itself: the default mission, its world, the paper's 800 px camera, flown by the
+    # command's own code on virtual time (the same command in real time over UDP: test_fly_sim's
+    # test_quick_start_converges_captures_and_lands, extended; its SIGINT test runs the command over UDP)
+    virtual_cli(monkeypatch)
     rc = main(["fly", "--sim", "9"])
     out = capsys.readouterr().out
     # only a converged mission captures (a timeout holds and lands without images)

@@ -166,18 +166,23 @@ class Observer:
     # -- measurements -----------------------------------------------------------------------------------
 
     def measure(self, origin: tuple[float, float, float], vertices: np.ndarray, altitude: float,
-                sysids: list[int] | None = None) -> Measured:
-        """The :class:`Measured` of the flight so far (region frame about ``origin``, Q = ``vertices``)."""
+                sysids: list[int] | None = None, coverage_until: float | None = None) -> Measured:
+        """The :class:`Measured` of the flight so far (region frame about ``origin``, Q = ``vertices``;
+        ``coverage_until``: see :func:`measure_tracks`)."""
         with self._lock:
             tracks = [Track(tr.sysid, list(tr.t), list(tr.lla), list(tr.modes), vz=list(tr.vz))
                       for tr in self.tracks.values()
                       if sysids is None or tr.sysid in sysids]
-        return measure_tracks(tracks, origin, vertices, altitude)
+        return measure_tracks(tracks, origin, vertices, altitude, coverage_until)
 
 
 def measure_tracks(tracks_in: list[Track], origin: tuple[float, float, float], vertices: np.ndarray,
-                   altitude: float) -> Measured:
-    """The :class:`Measured` of recorded tracks (pure: the observer's arithmetic, testable without PX4)."""
+                   altitude: float, coverage_until: float | None = None) -> Measured:
+    """The :class:`Measured` of recorded tracks (pure: the observer's arithmetic, testable without PX4).
+
+    ``coverage_until`` (the fixes' clock): where the coverage phase ended, when known (the fleet said it had
+    converged); the altitude error is measured up to it, not through the return over the take-off points.
+    """
     tracks = {tr.sysid: (np.array(tr.t), np.array(tr.lla), list(tr.modes)) for tr in tracks_in if tr.t}
     region = Region(np.asarray(vertices, dtype=float))
     enu = {k: geodetic_to_enu(lla[:, 0], lla[:, 1], lla[:, 2], origin) for k, (_, lla, _) in tracks.items()}
@@ -209,6 +214,8 @@ def measure_tracks(tracks_in: list[Track], origin: tuple[float, float, float], v
         if off.any():
             offboard_s += float(np.sum(np.diff(t)[off[1:]]))
         off &= t >= all_in
+        if coverage_until is not None:
+            off &= t < coverage_until
         if off.any():
             alt_err = max(alt_err, float(np.abs(lla[off, 2] - z0 - altitude).max()))
 

@@ -44,12 +44,13 @@ def px4_target(px4) -> tuple[list[str], int]:
 
 
 def fly(target: tuple[list[str], int], backend: str, *extra: str, timeout: float = 240.0, during=None,
-        mission: Path = MISSION) -> Flight:
+        mission: Path = MISSION, coverage_ends: str | None = None) -> Flight:
     """Fly ``mission`` with ``backend`` on ``target`` = (offboard URLs, GCS port): :func:`px4_target`, or an
     emulator's endpoints.
 
     ``during(proc, observer)`` runs while the flight is on (a fault drill); it returns when it is done, with
-    the part of the log it read (or None).
+    the part of the log it read (or None).  ``coverage_ends`` (without ``during``): a log line that ends the
+    coverage phase; the observer's altitude error is measured up to the moment it is read.
     """
     urls, gcs_port = target
     cfg = load_mission(mission)
@@ -61,8 +62,15 @@ def fly(target: tuple[list[str], int], backend: str, *extra: str, timeout: float
     with Observer(gcs_port) as obs:
         obs.wait_for(len(urls))
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        until = None
         try:
-            head = during(proc, obs) if during is not None else None
+            if during is not None:
+                head = during(proc, obs)
+            elif coverage_ends is not None:
+                head = wait_in_log(proc, coverage_ends, timeout)
+                until = time.monotonic()
+            else:
+                head = None
             out, err = proc.communicate(timeout=timeout)
             err = (head or "") + err
         except BaseException:
@@ -73,7 +81,7 @@ def fly(target: tuple[list[str], int], backend: str, *extra: str, timeout: float
                 proc.kill()
             raise
         o = cfg.origin
-        measured = obs.measure((o.lat, o.lon, o.alt), cfg.vertices, cfg.altitude)
+        measured = obs.measure((o.lat, o.lon, o.alt), cfg.vertices, cfg.altitude, coverage_until=until)
     try:
         parsed = json.loads(out) if out.strip() else None
     except json.JSONDecodeError:

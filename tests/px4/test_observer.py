@@ -68,3 +68,11 @@ def test_the_separation_outside_the_touchdowns_leaves_out_only_moments_both_are_
     b.modes = [(0.0, "AUTO.LOITER", False), (3.0, "OFFBOARD", True), (9.0, "AUTO.LAND", True),
                (9.5, "AUTO.LOITER", False)]  # b still in OFFBOARD then: that counts
     assert abs(measure_tracks([a, b], ORIGIN, SQUARE, 3.0).min_separation_not_landing - 0.5) < 0.02
+
+
+def test_altitude_error_stops_where_the_coverage_phase_ended_when_that_is_known():
+    # 3.4 m from t = 6 s on (the return over the take-off points, after the fleet converged at t = 5.5 s)
+    a = track(1, lambda t: 1.0, up=lambda t: 0.0 if t < 3 else (3.4 if t >= 6 else 3.1))
+    b = track(2, lambda t: 4.0)
+    assert abs(measure_tracks([a, b], ORIGIN, SQUARE, 3.0).max_altitude_error - 0.4) < 0.01
+    assert abs(measure_tracks([a, b], ORIGIN, SQUARE, 3.0, coverage_until=5.5).max_altitude_error - 0.1) < 0.01

@@ -28,10 +28,14 @@ from sim import SimFleet  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
-# Quicker than PX4 where only the wait is saved (take-off and landing speeds, the take-off ramp, the crawl):
-# the airframe, the estimate, the pre-flight checks and the failsafes stay PX4-like.
-FAST = {"COM_DISARM_LAND": 0.5, "MPC_TKO_SPEED": 3.0, "MPC_LAND_SPEED": 2.0, "MIS_TAKEOFF_ALT": 2.5,
-        "MPC_TKO_RAMP_T": 1.0, "MPC_LAND_CRWL": 2.0}
+# Quicker than PX4 where only the wait is saved (spool-up, take-off and landing speeds, the take-off ramp, the
+# crawl, the land detector, LAND_DETECT_S) and the pre-flight checks pass after PREARM_S, not PX4's 3 s (MAVSDK,
+# connected within 0.2 s, still sees the vehicle not armable, then armable): the airframe, the estimate and
+# the failsafes stay PX4-like.
+FAST = {"COM_DISARM_LAND": 0.5, "COM_SPOOLUP_TIME": 0.2, "MPC_TKO_SPEED": 3.0, "MPC_LAND_SPEED": 2.0,
+        "MIS_TAKEOFF_ALT": 2.5, "MPC_TKO_RAMP_T": 1.0, "MPC_LAND_CRWL": 2.0}
+LAND_DETECT_S = 0.5
+PREARM_S = 1.0
 EARTH = 6378137.0
 
 
@@ -109,15 +113,40 @@ async def fly_one(system, start) -> dict:
             "mode_after_stop": mode}
 
 
-def test_mavsdk_discovers_and_flies_several_vehicles_end_to_end():
-    with SimFleet(3, params=FAST) as fleet:
+async def spray(port: int, seconds: float, rng) -> None:
+    """Random datagrams at a vehicle's port, a third of them starting like a MAVLink 2 frame."""
+    noise = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            for _ in range(10):
+                n = rng.randrange(1, 280)
+                data = bytes(rng.randrange(256) for _ in range(n))
+                if rng.random() < 0.3:
+                    data = b"\xfd" + data  # looks like a MAVLink 2 frame start
+                noise.sendto(data, ("127.0.0.1", port))
+            await asyncio.sleep(0.01)
+    finally:
+        noise.close()
+
+
+def test_mavsdk_discovers_and_flies_several_vehicles_end_to_end_through_garbage():
+    """Two of three vehicles fly at once, one of them with garbage sprayed at its port the whole flight
+    (one flight for both: the garbage flight was a test of its own, 14 s of MAVSDK real time)."""
+    import random
+
+    with SimFleet(3, params=FAST, land_detect_s=LAND_DETECT_S, prearm_delay=PREARM_S) as fleet:
         async def main():
             async with Mavsdk(gcs_config()) as m:
                 for e in fleet.endpoints:
                     await m.add_any_connection(e.mavsdk_url)
                 found = await systems_by_id(m, {1, 2, 3})
-                return await asyncio.gather(fly_one(found[1], fleet.endpoints[0].start),
-                                            fly_one(found[3], fleet.endpoints[2].start))
+                noisy = asyncio.ensure_future(spray(fleet.endpoints[0].vehicle_port, 60.0, random.Random(5)))
+                try:
+                    return await asyncio.gather(fly_one(found[1], fleet.endpoints[0].start),
+                                                fly_one(found[3], fleet.endpoints[2].start))
+                finally:
+                    noisy.cancel()
         results = run(main(), 90)
         for r in results:
             # 1.5 m/s for 2 s, behind PX4's velocity lag and the estimate's drift
@@ -125,45 +154,7 @@ def test_mavsdk_discovers_and_flies_several_vehicles_end_to_end():
             assert r["mode_after_stop"] == FlightMode.HOLD
         assert [v.armed for v in fleet.vehicles] == [False, False, False]
         assert not fleet.vehicles[1].has_flown and fleet.vehicles[0].has_flown
-        assert fleet.error is None
-
-
-def test_garbage_on_the_port_changes_nothing_in_an_offboard_flight():
-    with SimFleet(1, params=FAST) as fleet:
-        ep = fleet.endpoints[0]
-        noise = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        rng = __import__("random").Random(5)
-
-        async def spray(seconds: float):
-            end = time.monotonic() + seconds
-            while time.monotonic() < end:
-                for _ in range(10):
-                    n = rng.randrange(1, 280)
-                    data = bytes(rng.randrange(256) for _ in range(n))
-                    if rng.random() < 0.3:
-                        data = b"\xfd" + data  # looks like a MAVLink 2 frame start
-                    noise.sendto(data, ("127.0.0.1", ep.vehicle_port))
-                await asyncio.sleep(0.01)
-
-        async def main():
-            async with Mavsdk(gcs_config()) as m:
-                await m.add_any_connection(ep.mavsdk_url)
-                system = (await systems_by_id(m, {1}))[1]
-                tel = await ready(system)
-                await arm_and_take_off(system, tel)
-                off = await start_offboard(system)
-                before = await first(tel.subscribe_position_velocity_ned())
-                await off.set_velocity_ned(VelocityNedYaw(1.0, 0.0, 0.0, 0.0))
-                await spray(2.0)
-                after = await first(tel.subscribe_position_velocity_ned())
-                mode = await first(tel.subscribe_flight_mode())
-                await off.stop()
-                return after.position.north_m - before.position.north_m, mode
-        try:
-            moved, mode = run(main())
-        finally:
-            noise.close()
-        assert mode == FlightMode.OFFBOARD and moved > 0.9  # 1 m/s for 2 s, behind PX4's lag
+        # the garbage reached vehicle 1, was refused as such, and changed nothing in its flight
         st = fleet.stats(0)
         assert st["rx_bad"] > 100 and st["rx_errors"] == 0
         assert fleet.error is None
