@@ -2,7 +2,8 @@
 
 - Recordings that commands write by default go to a temporary folder, not the checkout.
 - ``px4_sitl``: real PX4 SITL instances (``tests/px4sitl.py``), skipped with the reason where PX4 is absent;
-  the tests that use them (and the six-agent flights) share one pytest-xdist worker.
+  the tests that use them (and the six-agent flights) share one pytest-xdist worker, and each has the
+  machine to itself while it flies (marker ``machine``, ``tests/machine_lock.py``).
 """
 
 import os
@@ -10,19 +11,24 @@ import tempfile
 
 import pytest
 
+from machine_lock import pytest_runtest_protocol, pytest_unconfigure  # noqa: F401 (hooks of this conftest)
 from px4sitl import Px4Sitl, px4_dir, skip_reason
 
-os.environ.setdefault("COVPHOTO_RUNS_DIR", tempfile.mkdtemp(prefix="covphoto-test-runs-"))
+# made by the controlling pytest process before it starts its xdist workers, which inherit it
+if "COVPHOTO_RUNS_DIR" not in os.environ:
+    os.environ["COVPHOTO_RUNS_DIR"] = tempfile.mkdtemp(prefix="covphoto-test-runs-")
 
 
 def pytest_collection_modifyitems(config, items):
     """The PX4 SITL tests and the six-agent flights run one after another on one pytest-xdist worker
     (``--dist loadgroup``): PX4 locks its instance numbers machine-wide, and each of these flies a fleet of
-    real processes in real time, so two at once would fight for the instances and the cores."""
+    real processes in real time, so two at once would fight for the instances and the cores; and while one
+    flies, the other worker waits (marker ``machine``)."""
     for item in items:
         if (item.get_closest_marker("px4") is not None or item.get_closest_marker("agents6") is not None
                 or "px4_sitl" in getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.xdist_group("fleets"))
+            item.add_marker(pytest.mark.machine)
 
 
 @pytest.fixture
