@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from covphoto.errors import InputError
+from mission.agreement import SmoothedVelocity
 from mission.outcome import EXIT_FAILED, Outcome, exit_status
 from mission.supervisor import Observation
 
@@ -56,16 +57,26 @@ class Neighbour:
     vel: tuple[float, float] = (0.0, 0.0)  # east, north m/s
     mode: str = "UNKNOWN"
     seen: float = -1e9
+    #: when a HEARTBEAT first carried ``mode`` (the table's clock; it listens from connect on, in the link's thread)
+    mode_since: float = -1e9
+    #: ``vel`` smoothed message by message (mission.agreement.SmoothedVelocity), None before the first
+    vel_smooth: tuple[float, float] | None = None
+    #: its calm runs (table clock; end None: calm at the last message), below the table's ``still_speed``
+    calm: tuple[tuple[float, float | None], ...] = ()
 
 
 class NeighbourTable:
     """Every other vehicle heard on a link: GLOBAL_POSITION_INT and HEARTBEAT by system id."""
 
-    def __init__(self, link: Any, own_id: int, clock: Any) -> None:
+    def __init__(self, link: Any, own_id: int, clock: Any, smooth_s: float = 1.0, still_speed: float = 0.35) -> None:
         self.own_id = own_id
         self.clock = clock
+        #: the agreement's ``smooth_s`` and ``still_speed`` (run_agent sets them): smoothing message by message
+        self.smooth_s = float(smooth_s)
+        self.still_speed = float(still_speed)
         self._lock = threading.Lock()
         self._n: dict[int, Neighbour] = {}
+        self._smooth: dict[int, SmoothedVelocity] = {}
         self.received = 0  # every message the link delivered (the agent's share of the network's load)
         link.subscribe_all(self._on_message)
 
@@ -84,10 +95,16 @@ class NeighbourTable:
                 nb.relative_alt = msg.relative_alt * 1e-3
                 nb.vel = (msg.vy * 0.01, msg.vx * 0.01)
                 nb.seen = self.clock.now()
+                f = self._smooth.setdefault(sid, SmoothedVelocity())
+                f.update(nb.seen, np.array(nb.vel, float), self.smooth_s, self.still_speed)
+                nb.vel_smooth = (float(f.v[0]), float(f.v[1]))
+                nb.calm = tuple((s, e) for s, e in f.calm)
             elif msg.base_mode & 1:
                 from mission.mavlink_vehicle import px4_mode_name
 
-                nb.mode = px4_mode_name(msg.custom_mode)
+                mode = px4_mode_name(msg.custom_mode)
+                if mode != nb.mode:
+                    nb.mode, nb.mode_since = mode, self.clock.now()
 
     def fresh(self) -> list[Neighbour]:
         """The other vehicles heard within the last :data:`NEIGHBOUR_TIMEOUT_S`."""
@@ -144,8 +161,23 @@ def neighbour_observations(nbs: list[Neighbour], origin: Any, now: float) -> lis
     enu = geodetic_to_enu(np.array([nb.lat for nb in nbs]), np.array([nb.lon for nb in nbs]),
                           np.array([nb.alt for nb in nbs]), origin)
     return [Observation(f"sys{nb.system_id}", enu[k, :2].astype(float), np.array(nb.vel, float), nb.relative_alt,
-                        nb.mode, nb.mode == "OFFBOARD", now - nb.seen, own=False)
+                        nb.mode, nb.mode == "OFFBOARD", now - nb.seen, own=False, mode_age=mode_age(nb, now),
+                        **_smoothed(nb, now))
             for k, nb in enumerate(nbs)]
+
+
+def _smoothed(nb: Neighbour | None, now: float) -> dict[str, Any]:
+    """The Observation fields the table smoothed message by message (none before its first message)."""
+    if nb is None or nb.vel_smooth is None:
+        return {}
+    return {"calm": tuple((now - s, None if e is None else now - e) for s, e in nb.calm)}
+
+
+def mode_age(nb: Neighbour | None, now: float, mode: str | None = None) -> float | None:
+    """Seconds since ``nb`` was first heard in its mode (``mode``, where given, must be that mode)."""
+    if nb is None or nb.mode_since < -1e8 or (mode is not None and nb.mode != mode):
+        return None
+    return max(0.0, now - nb.mode_since)
 
 
 #: Streams the agent asks its own vehicle for, message id -> interval in microseconds.  MAVProxy fans every
@@ -237,6 +269,8 @@ def run_agent(cfg: Any, coverage: Any, vehicle: Any, neighbours: NeighbourTable,
                           min_separation=cfg.min_separation + cfg.margin, fence=fence_from_vertices(cfg.vertices),
                           gamma=min(1.0, cfg.barrier_rate / cfg.rate_hz))
     tuning = Tuning.from_config(cfg, min_vehicles=1, neighbour_wait_s=cfg.step_timeout_s)
+    # the agreement's smoothing, done message by message by the table
+    neighbours.smooth_s, neighbours.still_speed = tuning.smooth_s, tuning.still_speed
     ctrl = AgentController(coverage, cfg.gain, cfg.max_speed, cfg.controller, cfg.refine_softness, cfg.refine_speed,
                            cfg.refine_decay_s, cfg.rate_hz)
     stages = ctrl.stages  # the learning wrapper does not carry it
@@ -323,10 +357,12 @@ def run_agent(cfg: Any, coverage: Any, vehicle: Any, neighbours: NeighbourTable,
                         sup.request_stop()
                     now = clock.now()
                     s = vehicle.state()
+                    own_heard = neighbours.own()  # our vehicle as every agent hears it
                     own = Observation(vehicle.name, s.position if s.position_valid else None, s.velocity,
                                       s.altitude, s.mode, s.mode == "OFFBOARD", s.heartbeat_age, s.battery,
                                       ready=runner.step == Step.FLYING, captures=final_count(),
-                                      home=runner.home_xy)
+                                      home=runner.home_xy, mode_age=mode_age(own_heard, now, s.mode),
+                                      **_smoothed(own_heard, now))
                     others = neighbour_observations(neighbours.fresh(), origin, now)
                     heard.update(int(o.name[3:]) for o in others)
                     c = sup.step(now, [own] + others)

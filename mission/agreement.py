@@ -9,18 +9,28 @@ rule on that common input, so agents that see nearly the same telemetry reach th
 same agreed times without exchanging a message.
 
 What it observes
-    For every vehicle heard: its measured horizontal velocity, its mode and how long ago it was last heard (the supervisor's :class:`~mission.supervisor.Observation`).  The *members* are the
-    vehicles heard within ``silence_s`` and flying on their agents' setpoints (mode OFFBOARD).
+    For every vehicle heard (the supervisor's :class:`~mission.supervisor.Observation`): its mode, how long
+    ago it was last heard, and, dated message by message by the agent's link thread (``covphoto agent``'s
+    :class:`~mission.agent.NeighbourTable`), how long it has been in that mode (``mode_age``) and the runs
+    during which its velocity, smoothed over every message, stayed below ``still_speed`` (``calm``).
+    Without those it smooths the measured velocity over its own steps.  The *members* are the vehicles
+    heard within ``silence_s`` and flying on their agents' setpoints (mode OFFBOARD).
 
 The rule
     * Start: every agent holds still until every vehicle heard flies on its agent's setpoints (or
-      ``start_wait_s`` has passed), then starts the paper's law at the next grid slot ``lead_s`` ahead, so
-      all start within a slot of each other, as the centralised fleet starts everyone at once.
+      ``start_wait_s`` has passed), then starts the paper's law at the next grid slot ``lead_s`` after the
+      instant that became true, so all start within a slot of each other, as the centralised fleet starts
+      everyone at once.  The instant is dated from the HEARTBEATs (when the last member was first heard in
+      the flying mode, the observations' ``mode_age``), not from when this agent looked: an agent still
+      waiting for its own climb looks seconds later (3 s seen on PX4 SITL) and would otherwise start a
+      slot late and carry that lag into every later decision; it starts at once instead, at the agreed
+      instant already past.
     * Each member's measured velocity is smoothed (time constant ``smooth_s``, as the supervisor does).
-      The fleet is *still* while every member's smoothed speed is below ``still_speed`` and the current
-      stage has run for at least its minimum duration (``min_stage_s``; the refinement's gain decays on
-      a schedule every agent knows, so its minimum is the same for all).
-    * When the fleet has been still for ``hold_s`` (at the instant ``D``), the agent *commits* to the
+      The fleet is *calm* while every member's smoothed speed is below ``still_speed`` (the intersection
+      of the members' calm runs); ``D`` is the end of its first calm stretch of ``hold_s`` that begins at
+      or after the current stage's minimum duration (``min_stage_s``; the refinement's gain decays on a
+      schedule every agent knows, so its minimum is the same for all).
+    * Once ``D`` has passed (every member heard up to it), the agent *commits* to the
       decision at ``T = grid-ceiling(D + lead_s)`` on the shared UNIX clock (``utc_offset`` maps the
       caller's clock to it): the next stage starts at ``T``, or, after the last stage, every agent holds
       at ``T`` and captures at ``T + capture_delay_s``.  A commitment is never withdrawn.
@@ -31,12 +41,16 @@ The rule
       holds) and the member set is frozen.
 
 Why the agents agree
-    They read the same messages, so they see the fleet become still at instants ``D`` that differ only by
-    the observation jitter ``delta`` (network delay, step period, a lost message delaying a filter update).
-    With ``lead_s > delta`` every agent has committed before the earliest ``T`` acts, so no agent's
-    action can hide the stillness from another; rounding ``D + lead_s`` up to a ``grid_s`` grid maps
-    nearby instants to the same slot, or to adjacent slots when they straddle a grid line: the agreed
-    times differ by at most ``grid_s`` (0.25 s by default, within the 0.5 s asked of the captures).
+    They read the same messages, and ``D`` is read from the message history, not from the moment an
+    agent's step looks at it: agents compute instants ``D`` that differ only by the receipt jitter
+    ``delta`` of the messages (milliseconds through a router; more where a lost message shifts a filter
+    update), whenever each looks, and what a vehicle does after ``D`` cannot change it.  (Dated from the
+    moment a step looks, a refit that sped one vehicle up in the 20 ms between two agents' steps split
+    their captures by 8.5 s in a virtual-time learning flight, and an agent that first looked 3 s late,
+    waiting for its own climb, captured 0.78 s after the rest on PX4 SITL.)  With ``lead_s > delta`` every agent has committed before the
+    earliest ``T`` acts; rounding ``D + lead_s`` up to a ``grid_s`` grid maps nearby instants to the same
+    slot, or to adjacent slots when they straddle a grid line: the agreed times differ by at most
+    ``grid_s`` (0.25 s by default, within the 0.5 s asked of the captures).
 
 Why it terminates
     In each stage the commanded motion dies out (the paper's law converges exponentially, the refinement's
@@ -153,20 +167,43 @@ class Decision:
     events: list[str] = field(default_factory=list)
 
 
-class _Speed:
-    """Exponentially smoothed measured velocity of one vehicle."""
+class SmoothedVelocity:
+    """Exponentially smoothed measured velocity of one vehicle (``update`` per sample, ``v``, ``speed``).
 
-    def __init__(self) -> None:
+    Fed per message by the receiver's link thread (:class:`mission.agent.NeighbourTable`), it is the same for
+    every agent that hears the same messages, however late the agent first looks.  With a ``threshold`` given
+    to ``update`` it also keeps the *calm runs*, ``[start, end]`` sample times during which the smoothed
+    speed stayed below it (``end`` None: still calm at the last sample, time ``t``), for the last ``keep_s``:
+    the agreement dates the fleet's stillness from them, the same history for every agent, so a vehicle that
+    speeds up just after the decisive instant cannot split agents whose steps come a few milliseconds apart.
+    """
+
+    def __init__(self, keep_s: float = 120.0) -> None:
         self.v: np.ndarray | None = None
         self.t = 0.0
+        self.keep_s = float(keep_s)
+        self.calm: list[list[float | None]] = []
 
-    def update(self, t: float, v: np.ndarray, tau: float) -> None:
+    def update(self, t: float, v: np.ndarray, tau: float, threshold: float | None = None) -> None:
         if self.v is None:
             self.v, self.t = v.copy(), t
+        else:
+            a = 1.0 - math.exp(-max(t - self.t, 0.0) / tau)
+            self.v = self.v + a * (v - self.v)
+            self.t = t
+        if threshold is None:
             return
-        a = 1.0 - math.exp(-max(t - self.t, 0.0) / tau)
-        self.v = self.v + a * (v - self.v)
-        self.t = t
+        calm, running = self.speed < threshold, bool(self.calm) and self.calm[-1][1] is None
+        if calm and not running:
+            self.calm.append([t, None])
+        elif running and not calm:
+            self.calm[-1][1] = t
+        while self.calm and self.calm[0][1] is not None and self.calm[0][1] < t - self.keep_s:
+            self.calm.pop(0)
+
+    def calm_ages(self, now: float) -> tuple[tuple[float, float | None], ...]:
+        """The calm runs as ages before ``now`` (``end`` None: calm up to the last sample)."""
+        return tuple((now - s, None if e is None else now - e) for s, e in self.calm)
 
     @property
     def speed(self) -> float:
@@ -188,9 +225,9 @@ class Agreement:
     >>> from mission.supervisor import Observation
     >>> ag = Agreement(AgreementTuning(stages=1, hold_s=1.0, capture_delay_s=1.0), utc_offset=1000.0)
     >>> still = lambda n: Observation(n, np.zeros(2), np.zeros(2), 2.0, "OFFBOARD", own=False)
-    >>> d = [ag.step(t / 10, [still("a"), still("b")]) for t in range(40)][-1]
-    >>> d.converged, d.capture_utc
-    (True, 1004.25)
+    >>> d = [ag.step(t / 10, [still("a"), still("b")]) for t in range(60)][-1]
+    >>> d.converged, d.capture_utc  # start at 1 s, still from 3 s (stage minimum) to 4 s, hold at 5 s
+    (True, 1006.0)
     """
 
     def __init__(self, tuning: AgreementTuning, utc_offset: float = 0.0) -> None:
@@ -199,9 +236,10 @@ class Agreement:
         self.stage = 0
         self.members: frozenset[str] = frozenset()
         self._first_member: float | None = None
-        self._speeds: dict[str, _Speed] = {}
+        self._speeds: dict[str, SmoothedVelocity] = {}  # smoothed here, for observations without ``calm``
+        #: each vehicle's calm runs on the caller's clock (end: its last message's time while still calm)
+        self._calm: dict[str, list[tuple[float, float]]] = {}
         self._stage_start: float | None = None
-        self._still_since: float | None = None
         self._switch_at: float | None = None
         self._final = False
         self._capture_at: float | None = None
@@ -211,6 +249,22 @@ class Agreement:
         g = self.tuning.grid_s
         # a hair below the grid line counts as on it: float noise must not push equal times apart
         return math.ceil((t + self.utc_offset) / g - 1e-9) * g - self.utc_offset
+
+    def _decided(self) -> float | None:
+        """The instant ``D`` the fleet had been still for ``hold_s`` in this stage, or None (not yet).
+
+        The first ``hold_s`` of the fleet's calm (every member's smoothed speed below ``still_speed``) that
+        starts at or after the stage's minimum: read from the members' calm runs, so it is the same instant
+        for every agent that heard the same messages, whenever it looks, and what a vehicle does after ``D``
+        cannot change it.  Fewer than two members are never still.
+        """
+        tu = self.tuning
+        if len(self.members) < 2 or any(n not in self._calm for n in self.members):
+            return None
+        common = [(self._stage_start + tu.minimum(self.stage), math.inf)]
+        for n in sorted(self.members):
+            common = _intersect(common, self._calm[n])
+        return next((s + tu.hold_s for s, e in common if e - s >= tu.hold_s - 1e-9), None)
 
     def _is_member(self, o: Any) -> bool:
         # by mode, not altitude: a PX4 home estimate jitters by half a metre, so a low flight's relative
@@ -223,12 +277,20 @@ class Agreement:
         tu = self.tuning
         self.members = frozenset(o.name for o in observations if self._is_member(o))
         heard = {o.name for o in observations if o.heartbeat_age <= tu.silence_s}
+        # when each member was first heard flying: the same HEARTBEAT for every agent (now, where unknown)
+        entered = [min(now, now - o.mode_age) if getattr(o, "mode_age", None) is not None else now
+                   for o in observations if o.name in self.members]
         if self.members and self._first_member is None:
-            self._first_member = now
-        if self._switch_at is None and len(self.members) >= 2 and (
-                heard <= self.members or now - self._first_member >= tu.start_wait_s):
-            self._switch_at = self._slot(now + tu.lead_s)
-            events.append(f"{len(self.members)} flying: starting at UTC {self._switch_at + self.utc_offset:.2f}")
+            self._first_member = min(entered)
+        if self._switch_at is None and len(self.members) >= 2:
+            decided = None
+            if heard <= self.members:
+                decided = max(entered)
+            elif now - self._first_member >= tu.start_wait_s:
+                decided = self._first_member + tu.start_wait_s
+            if decided is not None:
+                self._switch_at = self._slot(decided + tu.lead_s)
+                events.append(f"{len(self.members)} flying: starting at UTC {self._switch_at + self.utc_offset:.2f}")
         if self._switch_at is not None and now >= self._switch_at:
             self.stage = 1
             self._stage_start = self._switch_at
@@ -253,8 +315,17 @@ class Agreement:
         tu = self.tuning
         events: list[str] = []
         for o in observations:
-            if o.velocity is not None and o.heartbeat_age <= tu.silence_s:
-                self._speeds.setdefault(o.name, _Speed()).update(now, np.asarray(o.velocity, float), tu.smooth_s)
+            if o.heartbeat_age > tu.silence_s:
+                continue
+            calm = getattr(o, "calm", None)
+            if calm is not None:
+                # smoothed and dated at the source, message by message: not over this agent's steps
+                last = now - o.heartbeat_age
+                self._calm[o.name] = [(now - a, last if b is None else now - b) for a, b in calm]
+            elif o.velocity is not None:
+                f = self._speeds.setdefault(o.name, SmoothedVelocity())
+                f.update(now, np.asarray(o.velocity, float), tu.smooth_s, tu.still_speed)
+                self._calm[o.name] = [(float(a), now if b is None else float(b)) for a, b in f.calm]
         restart = False
         if self.stage == 0:
             return self._start(now, observations, events)
@@ -270,7 +341,6 @@ class Agreement:
                 self.members = members
                 self.stage = 1
                 self._stage_start = now
-                self._still_since = None
                 self._switch_at = None
                 self._final = False
         if self._stage_start is None and self.members:
@@ -278,31 +348,36 @@ class Agreement:
         if self._switch_at is not None and now >= self._switch_at and not self._final:
             self.stage += 1
             self._stage_start = self._switch_at  # the agreed instant: the same for every agent
-            self._still_since = None
             self._switch_at = None
             events.append(f"stage {self.stage} from the agreed time")
         if self._switch_at is None and self._stage_start is not None:
-            still = (len(self.members) >= 2 and now - self._stage_start >= tu.minimum(self.stage)
-                     and all(self._speeds[n].speed < tu.still_speed for n in self.members if n in self._speeds)
-                     and all(n in self._speeds for n in self.members))
-            if not still:
-                self._still_since = None
-            else:
-                if self._still_since is None:
-                    self._still_since = now
-                if now - self._still_since >= tu.hold_s:
-                    decided = self._still_since + tu.hold_s
-                    self._switch_at = self._slot(decided + tu.lead_s)
-                    self._final = self.stage >= tu.stages
-                    utc = self._switch_at + self.utc_offset
-                    if self._final:
-                        self._capture_at = self._switch_at + tu.capture_delay_s
-                        events.append(f"fleet still for {tu.hold_s:g} s: holding at UTC {utc:.2f}, capturing "
-                                      f"at UTC {utc + tu.capture_delay_s:.2f}")
-                    else:
-                        events.append(f"fleet still for {tu.hold_s:g} s: stage {self.stage + 1} at UTC {utc:.2f}")
+            decided = self._decided()
+            if decided is not None:
+                self._switch_at = self._slot(decided + tu.lead_s)
+                self._final = self.stage >= tu.stages
+                utc = self._switch_at + self.utc_offset
+                if self._final:
+                    self._capture_at = self._switch_at + tu.capture_delay_s
+                    events.append(f"fleet still for {tu.hold_s:g} s: holding at UTC {utc:.2f}, capturing "
+                                  f"at UTC {utc + tu.capture_delay_s:.2f}")
+                else:
+                    events.append(f"fleet still for {tu.hold_s:g} s: stage {self.stage + 1} at UTC {utc:.2f}")
         converged = self._final and self._switch_at is not None and now >= self._switch_at
         return Decision(self.stage, tuple(sorted(self.members)), restart, self._switch_at, self._final, converged,
                         self._capture_at if self._final else None,
                         None if not self._final or self._capture_at is None else self._capture_at + self.utc_offset,
                         events)
+
+
+def _intersect(a: Sequence[tuple[float, float]], b: Sequence[tuple[float, float]]) -> list[tuple[float, float]]:
+    """The intersection of two sorted lists of disjoint closed intervals."""
+    out, i, j = [], 0, 0
+    while i < len(a) and j < len(b):
+        lo, hi = max(a[i][0], b[j][0]), min(a[i][1], b[j][1])
+        if lo <= hi:
+            out.append((lo, hi))
+        if a[i][1] < b[j][1]:
+            i += 1
+        else:
+            j += 1
+    return out

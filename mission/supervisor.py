@@ -160,6 +160,14 @@ class Observation:
     home : numpy.ndarray or None
         (2,) where it took off (region frame): after the control phase the supervisor flies it back there
         under the separation filter before the landing (None: it lands where it holds).
+    mode_age : float or None
+        Seconds since the vehicle was first heard in ``mode`` (None: unknown).  The agents' agreement dates
+        the start from it, the same HEARTBEAT for every agent, however late one of them looks.
+    calm : tuple of (float, float or None), or None
+        For the agents' agreement: the runs during which the velocity, smoothed message by message as it
+        was heard (:class:`mission.agreement.SmoothedVelocity`), stayed below ``still_speed``, as ages in
+        seconds before now (end None: calm up to the last message).  None: the agreement smooths
+        ``velocity`` over its own steps.
     """
 
     name: str
@@ -175,6 +183,8 @@ class Observation:
     busy: bool = False
     captures: int = 0
     home: np.ndarray | None = None
+    mode_age: float | None = None
+    calm: tuple[tuple[float, float | None], ...] | None = None
 
 
 @dataclass(frozen=True)

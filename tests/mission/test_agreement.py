@@ -8,6 +8,7 @@ its own step phase and clock origin).  No sockets, no sleeps.
 
 from __future__ import annotations
 
+import math
 import random
 
 import numpy as np
@@ -15,7 +16,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mission.agreement import Agreement, AgreementTuning
+from mission.agreement import Agreement, AgreementTuning, SmoothedVelocity
 from mission.supervisor import Observation
 
 RATE = 20.0
@@ -31,8 +32,23 @@ class Vehicle:
         self.v0, self.tau = v0, tau
         self.start: float | None = None  # still until its agent starts the first stage
         self.mode = "OFFBOARD"
+        self.offboard_at = 0.0  # in AUTO.LOITER (up, not yet on its agent's setpoints) before this
         self.silent_from = np.inf
         self.heading = rng.uniform(0, 2 * np.pi)
+        self.phase = rng.uniform(0, 1 / RATE)  # it sends GLOBAL_POSITION_INT at RATE from this phase on
+        self.noise_seed = rng.randrange(2 ** 31)
+
+    def last_message(self, t: float) -> int:
+        """The index of the last message sent at or before ``t``."""
+        return math.floor((t - self.phase) * RATE)
+
+    def message(self, m: int) -> tuple[float, np.ndarray]:
+        """Message ``m``: its time and its unit estimate error, the same bytes for every agent (MAVProxy
+        copies each message to every output)."""
+        return self.phase + m / RATE, random.Random(self.noise_seed * 1_000_003 + m).gauss(0, 1) * np.ones(2)
+
+    def mode_at(self, t: float) -> str:
+        return "AUTO.LOITER" if t < self.offboard_at else self.mode
 
     def velocity(self, t: float) -> np.ndarray:
         if self.start is None or t < self.start:
@@ -42,39 +58,67 @@ class Vehicle:
 
 
 class View:
-    """What one agent hears of the vehicles: late by ``delay`` +- ``jitter``, some messages lost, noisy."""
+    """What one agent hears of the vehicles' messages: late by ``delay`` + up to ``jitter``, some lost.
+
+    ``noise`` scales the estimate error each message carries (the same for every agent); ``own_noise`` adds
+    an error of this agent's own to every message it receives, harsher than any router.
+    """
 
     def __init__(self, vehicles: list[Vehicle], rng: random.Random, delay: float, jitter: float, loss: float,
-                 noise: float) -> None:
+                 noise: float, own_noise: float = 0.0, smoothing: bool = True) -> None:
         self.vehicles, self.rng = vehicles, rng
-        self.delay, self.jitter, self.loss, self.noise = delay, jitter, loss, noise
+        self.delay, self.jitter, self.loss, self.noise, self.own_noise = delay, jitter, loss, noise, own_noise
         self.last: dict[str, tuple[float, np.ndarray, str]] = {}
+        self.upto: dict[str, int] = {}  # the last message index that reached us or was lost
+        self.mode_since: dict[str, float] = {}  # when a message first carried the vehicle's mode (received)
+        self.smooth: dict[str, SmoothedVelocity] = {}  # per message received, as the agent's NeighbourTable
+        self.smoothing = smoothing
 
     def observe(self, now: float) -> list[Observation]:
         out = []
         for v in self.vehicles:
-            sent = now - self.delay - self.rng.uniform(0, self.jitter)
-            if sent < v.silent_from and self.rng.random() >= self.loss:
-                vel = v.velocity(sent) + self.rng.gauss(0, self.noise) * np.ones(2)
-                self.last[v.name] = (sent, vel, v.mode)
+            # every message sent up to a jittered delay ago arrives now, but for the lost ones
+            new = v.last_message(now - self.delay - self.rng.uniform(0, self.jitter))
+            for m in range(max(self.upto.get(v.name, new - 1), new - 4 * int(RATE)) + 1, new + 1):
+                self.upto[v.name] = m
+                sent, err = v.message(m)
+                if sent >= v.silent_from or self.rng.random() < self.loss:
+                    continue
+                vel = v.velocity(sent) + self.noise * err + self.rng.gauss(0, self.own_noise) * np.ones(2)
+                mode = v.mode_at(sent)
+                if v.name not in self.last or self.last[v.name][2] != mode:
+                    self.mode_since[v.name] = now
+                self.last[v.name] = (sent, vel, mode)
+                # smoothed per message on the vehicle's own time stamps, as the agent's NeighbourTable does
+                self.smooth.setdefault(v.name, SmoothedVelocity()).update(sent, vel, TUNING.smooth_s,
+                                                                          TUNING.still_speed)
             if v.name not in self.last:
                 continue
             t, vel, mode = self.last[v.name]
-            out.append(Observation(v.name, np.zeros(2), vel, 2.0, mode, mode == "OFFBOARD", now - t, own=False))
+            out.append(Observation(v.name, np.zeros(2), vel, 2.0, mode, mode == "OFFBOARD", now - t, own=False,
+                                   mode_age=now - self.mode_since[v.name],
+                                   calm=self.smooth[v.name].calm_ages(now) if self.smoothing else None))
         return out
 
 
 def fly(n: int = 4, seed: int = 0, *, loss: float = 0.0, jitter: float = 0.05, noise: float = 0.05,
-        tuning: AgreementTuning = TUNING, events=(), until: float = 120.0):
-    """Run n agents in closed loop; returns per-agent logs of (switch UTC times, capture UTC, hold times)."""
+        own_noise: float = 0.0, tuning: AgreementTuning = TUNING, events=(), until: float = 120.0, offboard_at=(),
+        looks_from=()):
+    """Run n agents in closed loop; returns per-agent logs of (switch UTC times, capture UTC, hold times).
+
+    ``offboard_at``: when each vehicle enters OFFBOARD (default all at 0).  ``looks_from``: when each agent
+    makes its first step (default 0; later: it waits for its own climb), its view listening all along.
+    """
     rng = random.Random(seed)
     vehicles = [Vehicle(f"sys{k + 1}", rng.uniform(0.8, 1.0), rng.uniform(1.0, 1.5), rng) for k in range(n)]
+    for v, t_on in zip(vehicles, offboard_at):
+        v.offboard_at = t_on
     agents = []
     for k in range(n):
         offset = rng.uniform(1e9, 2e9)  # each agent's monotonic clock has its own origin
         agents.append(dict(ag=Agreement(tuning, offset), offset=offset, phase=rng.uniform(0, 1 / RATE),
                            view=View(vehicles, random.Random(rng.random()), rng.uniform(0, 0.03), jitter, loss,
-                                     noise),
+                                     noise, own_noise),
                            stage=0, switches=[], capture=None, hold=None, alive=True, restarts=0, events=[]))
     pending = sorted(events, key=lambda e: e[0])
     t = 0.0
@@ -85,7 +129,10 @@ def fly(n: int = 4, seed: int = 0, *, loss: float = 0.0, jitter: float = 0.05, n
             if not a["alive"] or a["capture"] is not None:
                 continue
             now = t + a["phase"]
-            d = a["ag"].step(now - a["offset"] + 1e9, a["view"].observe(now))  # any clock: here a shifted one
+            seen = a["view"].observe(now)  # the link's thread hears the network whether the agent looks or not
+            if now < (looks_from[k] if k < len(looks_from) else 0.0):
+                continue
+            d = a["ag"].step(now - a["offset"] + 1e9, seen)  # any clock: here a shifted one
             a["events"] += d.events
             if d.restart:
                 a["restarts"] += 1
@@ -148,6 +195,26 @@ def test_the_captures_share_one_slot_when_the_views_agree_exactly():
     # no jitter and no noise, only the agents' different step phases: often the very same slot
     utc = {round(a["ag"]._capture_at + a["ag"].utc_offset, 6) for a in agents}
     assert len(utc) <= 2 and spread(list(utc)) <= TUNING.grid_s + 1e-9
+
+
+def _start_utc(agent) -> float:
+    line = next(e for e in agent["events"] if "flying: starting at UTC" in e)
+    return float(line.rsplit(" ", 1)[1])
+
+
+@pytest.mark.parametrize("looks", [3.0, 5.0])
+@pytest.mark.parametrize("seed", range(6))
+def test_an_agent_that_looks_late_starts_in_the_same_slot_and_captures_with_the_rest(seed, looks):
+    """Seen on PX4 SITL: one agent waited 3 s for its own climb after its vehicle was in OFFBOARD and dated
+    the start from its first look, a slot-and-more late, so its capture came 0.78 s after the others'.
+    The start is dated from the HEARTBEATs every agent hears (``mode_age``), so it starts at once instead,
+    and the stillness from the messages (``still_for``), so its vehicle's late motion does not split the rest."""
+    agents, _ = fly(4, seed, offboard_at=(0.3, 0.9, 0.6, 1.2), looks_from=(0.0, looks, 0.0, 0.0))
+    starts = [_start_utc(a) - 1e9 for a in agents]  # fly() puts the UNIX clock at 1e9 + t
+    assert spread(starts) <= TUNING.grid_s + 1e-6, [a["events"][:2] for a in agents]
+    assert starts[0] >= 1.2 + TUNING.lead_s - 1e-6  # not before the last vehicle was up and a lead after
+    assert agents[1]["switches"][0][1] >= looks  # the late one started at its first look, the agreed time past
+    assert_agree(agents)
 
 
 def kill(index: int, how: str):
@@ -218,6 +285,14 @@ def test_the_refinement_lasts_at_least_its_minimum():
     for a in agents:
         s2 = [t for s, t in a["switches"] if s == 2][-1]
         assert a["hold"] - s2 >= TUNING.minimum(2) + TUNING.hold_s
+
+
+def test_the_documented_example_holds():
+    import doctest
+
+    import mission.agreement
+
+    assert doctest.testmod(mission.agreement).failed == 0
 
 
 def test_tuning_is_checked():
