@@ -141,6 +141,10 @@ class Px4Sitl:
         finally:
             self.pids = []
             if self.run_dir is not None:
+                keep = os.environ.get("COVPHOTO_PX4_KEEP_LOGS")  # a folder: each fleet's PX4 logs are copied there
+                if keep:
+                    shutil.copytree(self.run_dir, Path(keep) / self.run_dir.name, symlinks=True,
+                                    ignore=shutil.ignore_patterns("bin"), dirs_exist_ok=True)
                 shutil.rmtree(self.run_dir, ignore_errors=True)
                 self.run_dir = None
             self._release_lock()

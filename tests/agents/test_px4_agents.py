@@ -31,13 +31,30 @@ ALTITUDE_M = 3.0
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_three_agents_fly_px4_sitl_over_mavproxy(px4_sitl, mavproxy):
-    px4 = px4_sitl(3, **FLEET)  # homes 3 m apart: PX4's own take-off swings 0.4-1.3 m (README, PX4 SITL)
     cfg = fast_mission(altitude=ALTITUDE_M)
-    with Observer(14550 + px4.port_shift) as obs:
-        obs.wait_for(3)
-        run = run_agents([i.offboard_port for i in px4.instances], [i.sysid for i in px4.instances],
-                         ",".join(str(x) for x in px4.origin), TIMEOUT_S, mavproxy=mavproxy, altitude=ALTITUDE_M)
-        m = obs.measure(px4.origin, cfg.vertices, cfg.altitude)
+    routers = []
+
+    def router(masters, outs):
+        routers.append(mavproxy(masters, outs))
+        return routers[-1]
+
+    for attempt in (1, 2):
+        px4 = px4_sitl(3, **FLEET)  # homes 3 m apart: PX4's own take-off swings 0.4-1.3 m (README, PX4 SITL)
+        with Observer(14550 + px4.port_shift) as obs:
+            obs.wait_for(3)
+            run = run_agents([i.offboard_port for i in px4.instances], [i.sysid for i in px4.instances],
+                             ",".join(str(x) for x in px4.origin), TIMEOUT_S, mavproxy=router,
+                             altitude=ALTITUDE_M)
+            m = obs.measure(px4.origin, cfg.vertices, cfg.altitude)
+            faults = obs.sensor_faults()
+        if not faults or attempt == 2:
+            break
+        # PX4 SIH lost its own simulated sensors (observer.SENSOR_FAULT): that flight says nothing of the agents
+        # either way, so a fresh fleet flies it again, once; a second such loss fails below like any other
+        print(f"attempt 1: PX4 reported its own sensors failing ({faults}); flying again on a fresh fleet")
+        for mp in routers:
+            mp.stop()
+        px4.stop()
     print(f"observer: min separation {m.min_separation:.3f} m ({m.closest}), {m.max_outside:.3f} m outside Q")
     for k, r in enumerate(run.results):
         assert run.returncodes[k] == 0 and r is not None, run.logs[k][-3000:]

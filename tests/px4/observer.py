@@ -34,6 +34,14 @@ class Track:
     modes: list[tuple[float, str, bool]] = field(default_factory=list)  # (t, PX4 mode, armed) per heartbeat
     addr: tuple[str, int] | None = None
     vz: list[float] = field(default_factory=list)  # m/s, down (GLOBAL_POSITION_INT.vz)
+    #: (t, text) of each STATUSTEXT in which PX4 says its own (simulated) sensors gave no data
+    sensor_faults: list[tuple[float, str]] = field(default_factory=list)
+
+
+#: How PX4's health checks say that a sensor's data stopped (STATUSTEXT).  Seen on PX4 SIH in this repository's
+#: CI on 2 cores just after a take-off, on one of three instances: baro and compass at once, then "Battery
+#: unhealthy", a failsafe and a landing -- the simulator's own sensors, which nothing covphoto sends touches.
+SENSOR_FAULT = "No valid data from"
 
 
 def px4_mode(custom_mode: int) -> str:
@@ -140,6 +148,14 @@ class Observer:
                 tr.vz.append(m.vz * 1e-2)
             elif t == "HEARTBEAT" and m.autopilot == mavlink.MAV_AUTOPILOT_PX4:
                 tr.modes.append((now, px4_mode(m.custom_mode), bool(m.base_mode & 128)))
+            elif t == "STATUSTEXT" and SENSOR_FAULT in m.text:
+                tr.sensor_faults.append((now, m.text))
+
+    def sensor_faults(self) -> dict[int, list[str]]:
+        """What each vehicle said of its own sensors failing (PX4 SIH: "No valid data from Baro 0")."""
+        with self._lock:
+            return {sid: [text for _, text in tr.sensor_faults] for sid, tr in self.tracks.items()
+                    if tr.sensor_faults}
 
     def _ask(self) -> None:
         with self._lock:

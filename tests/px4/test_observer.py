@@ -76,3 +76,21 @@ def test_altitude_error_stops_where_the_coverage_phase_ended_when_that_is_known(
     b = track(2, lambda t: 4.0)
     assert abs(measure_tracks([a, b], ORIGIN, SQUARE, 3.0).max_altitude_error - 0.4) < 0.01
     assert abs(measure_tracks([a, b], ORIGIN, SQUARE, 3.0, coverage_until=5.5).max_altitude_error - 0.1) < 0.01
+
+
+def test_px4_saying_its_sensors_failed_is_kept_per_vehicle():
+    """STATUSTEXT on the GCS link, as PX4 sends it (packed by pymavlink), through the observer's own parser."""
+    import threading
+
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from observer import Observer
+
+    obs = Observer.__new__(Observer)  # its parser and bookkeeping, without the socket and thread
+    obs.tracks, obs._lock = {}, threading.Lock()
+    mav = mavlink.MAVLink(None, srcSystem=2, srcComponent=1)
+    rx = mavlink.MAVLink(None)
+    for text in (b"Takeoff detected", b"Preflight Fail: No valid data from Baro 0", b"Landing detected"):
+        (m,) = rx.parse_buffer(mav.statustext_encode(6, text).pack(mav))
+        obs._take(m, ("127.0.0.1", 18571), 1.0)
+    assert obs.sensor_faults() == {2: ["Preflight Fail: No valid data from Baro 0"]}
