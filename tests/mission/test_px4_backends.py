@@ -27,6 +27,11 @@ from mission.vehicle import GeoPoint, Phase
 sys.path.insert(0, str(Path(__file__).parent))
 from virtual_fleet import fly_virtual, virtual_vehicles  # noqa: E402
 
+#: "On the ground" by the reported altitude: the emulator's vertical estimate wanders like PX4's EKF
+#: (sim.estimator: 0.18 m sd, correlated over 6 s), so two readings differ by up to 3 sd of a difference;
+#: a 0.2 m bound failed in a CI rehearsal at 0.31 m with the vehicle landed and disarmed.
+GROUND_M = 3 * np.sqrt(2) * sim.EstimatorError().alt_sd
+
 LAYOUT = np.array([[0.5, 0.5], [2.0, 0.5]])
 QUICK = {"COM_DISARM_LAND": 0.5, "COM_SPOOLUP_TIME": 0.2, "MPC_TKO_SPEED": 3.0, "MPC_LAND_SPEED": 2.0,
          "MPC_TKO_RAMP_T": 1.0, "MPC_LAND_CRWL": 2.0}
@@ -103,7 +108,7 @@ def test_position_setpoints_hold_position_and_altitude_on_a_lagging_vehicle(back
         s = v.state()
         assert s.local_origin is not None  # tied through GPS_GLOBAL_ORIGIN, not HOME_POSITION
         # the emulator's estimate wanders 0.2-0.3 m on the ground, as PX4's EKF does
-        assert np.linalg.norm(s.position - LAYOUT[0]) < 0.5 and abs(s.altitude) < 0.2
+        assert np.linalg.norm(s.position - LAYOUT[0]) < 0.5 and abs(s.altitude) < GROUND_M
         v.arm(30.0)
         v.takeoff(2.0, 40.0)
         assert abs(v.state().altitude - 2.0) < 0.3
@@ -122,7 +127,7 @@ def test_position_setpoints_hold_position_and_altitude_on_a_lagging_vehicle(back
         assert max(abs(s.altitude - 2.0) for s in seen) < 0.3
         v.land(40.0)
         v.wait_disarmed(20.0)
-        assert v.state().landed and abs(v.state().altitude) < 0.2
+        assert v.state().landed and abs(v.state().altitude) < GROUND_M
 
 
 def _probe_cameras(vs) -> None:
