@@ -1,10 +1,9 @@
 """The machine, shared among pytest-xdist workers: a fleet test has it to itself while it flies.
 
-A fleet test (marker ``machine``) flies real processes in real time.  PX4 SITL's simulated sensors time out
-when its process is starved: in a CI run beside a reconstruction on the other worker, one PX4 instance said
-"Preflight Fail: No valid data from Baro 0" just after take-off, failed safe and landed.  So under xdist
-every test holds one lock file shared and a fleet test holds it exclusive: the other worker waits between
-its tests while a fleet flies.  A turnstile taken first keeps the worker that asks for the machine whole
+A fleet test (marker ``machine``) flies real processes in real time (PX4 SITL, agents, MAVProxy), whose timing
+is what it tests; a real autopilot never shares its processor with the ground's work.  So under xdist every
+test holds one lock file shared and a fleet test holds it exclusive: the other worker waits between its
+tests while a fleet flies.  A turnstile taken first keeps the worker that asks for the machine whole
 from being starved by the other's back-to-back shared holds.
 
 The lock files live in a folder the controlling pytest process makes before it starts its workers (they
