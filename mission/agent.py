@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from covphoto.errors import InputError
-from mission.agreement import SmoothedVelocity
+from mission.agreement import SmoothedVelocity, calm_ages
 from mission.outcome import EXIT_FAILED, Outcome, exit_status
 from mission.supervisor import Observation
 
@@ -170,7 +170,7 @@ def _smoothed(nb: Neighbour | None, now: float) -> dict[str, Any]:
     """The Observation fields the table smoothed message by message (none before its first message)."""
     if nb is None or nb.vel_smooth is None:
         return {}
-    return {"calm": tuple((now - s, None if e is None else now - e) for s, e in nb.calm)}
+    return {"calm": calm_ages(nb.calm, now)}
 
 
 def mode_age(nb: Neighbour | None, now: float, mode: str | None = None) -> float | None:

@@ -47,10 +47,10 @@ Why the agents agree
     update), whenever each looks, and what a vehicle does after ``D`` cannot change it.  (Dated from the
     moment a step looks, a refit that sped one vehicle up in the 20 ms between two agents' steps split
     their captures by 8.5 s in a virtual-time learning flight, and an agent that first looked 3 s late,
-    waiting for its own climb, captured 0.78 s after the rest on PX4 SITL.)  With ``lead_s > delta`` every agent has committed before the
-    earliest ``T`` acts; rounding ``D + lead_s`` up to a ``grid_s`` grid maps nearby instants to the same
-    slot, or to adjacent slots when they straddle a grid line: the agreed times differ by at most
-    ``grid_s`` (0.25 s by default, within the 0.5 s asked of the captures).
+    waiting for its own climb, captured 0.78 s after the rest on PX4 SITL.)  With ``lead_s > delta``
+    every agent has committed before the earliest ``T`` acts; rounding ``D + lead_s`` up to a ``grid_s`` grid
+    maps nearby instants to the same slot, or to adjacent slots when they straddle a grid line: the agreed
+    times differ by at most ``grid_s`` (0.25 s by default, within the 0.5 s asked of the captures).
 
 Why it terminates
     In each stage the commanded motion dies out (the paper's law converges exponentially, the refinement's
@@ -203,11 +203,16 @@ class SmoothedVelocity:
 
     def calm_ages(self, now: float) -> tuple[tuple[float, float | None], ...]:
         """The calm runs as ages before ``now`` (``end`` None: calm up to the last sample)."""
-        return tuple((now - s, None if e is None else now - e) for s, e in self.calm)
+        return calm_ages(self.calm, now)
 
     @property
     def speed(self) -> float:
         return math.inf if self.v is None else float(np.hypot(*self.v))
+
+
+def calm_ages(runs: Sequence[Sequence[float | None]], now: float) -> tuple[tuple[float, float | None], ...]:
+    """Calm runs ``[start, end]`` (``end`` None: still calm) as ages before ``now``, as Observation.calm has them."""
+    return tuple((now - s, None if e is None else now - e) for s, e in runs)
 
 
 class Agreement:
