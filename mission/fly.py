@@ -21,7 +21,6 @@ import argparse
 import contextlib
 import json
 import logging
-import signal
 import sys
 import threading
 from collections.abc import Callable
@@ -162,24 +161,17 @@ def build_config(args: argparse.Namespace):
 def stop_on_signals(stop: threading.Event):
     """SIGINT, SIGTERM and SIGHUP set ``stop`` (the fleet then holds and lands everyone) instead of killing us.
 
-    SIGHUP is what a closing terminal or SSH session sends: the vehicles are still in the air then.
+    SIGHUP is what a closing terminal or SSH session sends: the vehicles are still in the air then.  The
+    event is set from a watcher thread, never from the handler (:mod:`covphoto.signals` says why).
     """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
+    from covphoto.signals import event_on_signals
 
-    def handler(signum, _frame):
+    def say(name: str) -> None:
         if not stop.is_set():
-            log.warning("mission: %s received: holding, then landing every vehicle", signal.Signals(signum).name)
-        stop.set()
+            log.warning("mission: %s received: holding, then landing every vehicle", name)
 
-    sigs = [signal.SIGINT, signal.SIGTERM] + ([signal.SIGHUP] if hasattr(signal, "SIGHUP") else [])
-    old = {s: signal.signal(s, handler) for s in sigs}
-    try:
+    with event_on_signals(stop, on_signal=say):
         yield
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
 
 
 def sim_layout(cfg, n: int, seed: int = 0):

@@ -367,50 +367,43 @@ def run(args: argparse.Namespace) -> int:
         fleet.stop()
         raise InputError(f"cannot bind the vehicle ports ({exc.strerror}); try --free-ports") from exc
     from covphoto import recording
+    from covphoto.signals import STOP_SIGNALS, event_on_signals
 
     stop = threading.Event()
-    why: list[str] = []
-    old: dict[int, Any] = {}
-
-    def on_signal(signum: int, _frame: Any) -> None:
-        why.append(signal.Signals(signum).name)
-        stop.set()
-
-    if threading.current_thread() is threading.main_thread():
-        for s in (signal.SIGTERM, signal.SIGHUP):
-            old[s] = signal.signal(s, on_signal)
-    rec = None
-    try:
-        rec = recording.open(args, "covphoto", "sim")
-        log = TelemetryLog(rec, args.record_rate)
-        t0 = time.monotonic()
-        # the fleet's first state goes in before anyone is told it runs: a signal right after
-        # "running" still leaves a recording that shows every vehicle
-        log.tick(0.0, fleet.vehicles)
-        if args.json:
-            print(json.dumps({"vehicles": [e.to_dict() for e in fleet.endpoints], "image_dir": fleet.image_dir}),
-                  flush=True)
-        else:
-            print(f"{'sysid':>5} {'east':>8} {'north':>8}  {'client (udpin)':<22} {'vehicle port':>12} {'gcs':>6}")
-            for e in fleet.endpoints:
-                print(f"{e.sysid:>5} {e.start[0]:>8.2f} {e.start[1]:>8.2f}  {e.host + ':' + str(e.client_port):<22} "
-                      f"{e.vehicle_port:>12} {e.gcs_port or '-':>6}", flush=True)
-            print("running; Ctrl-C to stop", file=sys.stderr, flush=True)
-        t_end = None if args.duration is None else t0 + args.duration
-        while not stop.is_set():
-            now = time.monotonic()
-            if t_end is not None and now >= t_end:
-                break
-            stop.wait(0.1 if t_end is None else max(0.0, min(0.1, t_end - now)))
-            if fleet.error is not None:
-                raise RuntimeError(f"simulator loop failed: {fleet.error}")
-            log.tick(time.monotonic() - t0, fleet.vehicles)  # ground truth, as the simulator has it
-    finally:
-        fleet.stop()
-        if rec is not None:
-            rec.close()
-        for s, h in old.items():
-            signal.signal(s, h)
+    # SIGINT stays a KeyboardInterrupt (main's one-line exit), through the same finally
+    with event_on_signals(stop, [s for s in STOP_SIGNALS if s != signal.SIGINT]) as why:
+        rec = None
+        try:
+            rec = recording.open(args, "covphoto", "sim")
+            log = TelemetryLog(rec, args.record_rate)
+            t0 = time.monotonic()
+            # the fleet's first state goes in before anyone is told it runs: a signal right after
+            # "running" still leaves a recording that shows every vehicle
+            log.tick(0.0, fleet.vehicles)
+            if args.json:
+                endpoints = [e.to_dict() for e in fleet.endpoints]
+                print(json.dumps({"vehicles": endpoints, "image_dir": fleet.image_dir}), flush=True)
+            else:
+                print(f"{'sysid':>5} {'east':>8} {'north':>8}  {'client (udpin)':<22} {'vehicle port':>12} "
+                      f"{'gcs':>6}")
+                for e in fleet.endpoints:
+                    client = e.host + ":" + str(e.client_port)
+                    print(f"{e.sysid:>5} {e.start[0]:>8.2f} {e.start[1]:>8.2f}  {client:<22} "
+                          f"{e.vehicle_port:>12} {e.gcs_port or '-':>6}", flush=True)
+                print("running; Ctrl-C to stop", file=sys.stderr, flush=True)
+            t_end = None if args.duration is None else t0 + args.duration
+            while not stop.is_set():
+                now = time.monotonic()
+                if t_end is not None and now >= t_end:
+                    break
+                stop.wait(0.1 if t_end is None else max(0.0, min(0.1, t_end - now)))
+                if fleet.error is not None:
+                    raise RuntimeError(f"simulator loop failed: {fleet.error}")
+                log.tick(time.monotonic() - t0, fleet.vehicles)  # ground truth, as the simulator has it
+        finally:
+            fleet.stop()
+            if rec is not None:
+                rec.close()
     if why:
         print(f"sim: stopped by {why[0]}", file=sys.stderr)
     if fleet.image_dir and os.path.isdir(fleet.image_dir):

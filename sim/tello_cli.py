@@ -24,6 +24,7 @@ import threading
 import time
 
 from covphoto.errors import InputError
+from covphoto.signals import event_on_signals
 
 HELP = "start N emulated DJI Tello EDUs (SDK 2.0 over UDP) on loopback"
 
@@ -220,10 +221,7 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise InputError(f"--host/--base-port: cannot listen ({exc})") from None
     stop = threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for s in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(s, lambda *_: stop.set())
-    with emu:
+    with event_on_signals(stop, (signal.SIGINT, signal.SIGTERM)), emu:
         info = {
             "drones": [
                 {"name": f"tello{k + 1}", "address": f"{h}:{p}", "start": [float(e), float(n)]}
