@@ -173,26 +173,36 @@ def project_halfplanes(u_nom: np.ndarray, G: np.ndarray, b: np.ndarray) -> np.nd
     nn = np.einsum("ij,ij->i", G, G)
     ok = nn > _TOL
     Gk, bk, nk = G[ok], b[ok], nn[ok]
-    # projections of u_nom onto each line G_k u = b_k
-    cands = [u_nom - ((Gk @ u_nom - bk) / nk)[:, None] * Gk]
-    # pairwise intersections of lines
-    m = len(Gk)
-    if m >= 2:
-        I, J = np.triu_indices(m, 1)
-        a1, a2 = Gk[I], Gk[J]
+    # The optimum is the nearest feasible candidate: a projection of u_nom onto one line G_k u = b_k, or
+    # the intersection of two.  An intersection lies on both its lines, so it is no nearer than either
+    # line's projection: once the nearest feasible projection is known, only the lines nearer than it can
+    # give a nearer intersection.  That skips most of the m^2 / 2 intersections (and their m-row checks) of
+    # a fleet's rows.  Ties go to the first candidate, projections before intersections, in row order.
+    excess = Gk @ u_nom - bk
+    dist2 = excess**2 / nk
+    proj = u_nom - (excess / nk)[:, None] * Gk
+    fp = feasible(proj)
+    best, d_best = np.zeros(2), np.inf
+    if fp.any():
+        d_proj = np.sum((proj[fp] - u_nom) ** 2, axis=1)
+        k = np.argmin(d_proj)
+        best, d_best = proj[fp][k], d_proj[k]
+    near = np.flatnonzero(dist2 <= d_best * (1.0 + 1e-9))  # the slack: dist2 and d_best round differently
+    if len(near) >= 2:
+        I, J = np.triu_indices(len(near), 1)
+        a1, a2 = Gk[near[I]], Gk[near[J]]
+        b1, b2 = bk[near[I]], bk[near[J]]
         det = a1[:, 0] * a2[:, 1] - a1[:, 1] * a2[:, 0]
         good = np.abs(det) > 1e-12
-        I, J, a1, a2, det = I[good], J[good], a1[good], a2[good], det[good]
-        b1, b2 = bk[I], bk[J]
-        x = (b1 * a2[:, 1] - b2 * a1[:, 1]) / det
-        y = (a1[:, 0] * b2 - a2[:, 0] * b1) / det
-        cands.append(np.column_stack([x, y]))
-    C = np.vstack(cands)
-    C = C[feasible(C)]
-    if len(C) == 0:
-        return np.zeros(2)
-    best = C[np.argmin(np.sum((C - u_nom) ** 2, axis=1))]
-    return best
+        a1, a2, b1, b2, det = a1[good], a2[good], b1[good], b2[good], det[good]
+        V = np.column_stack([(b1 * a2[:, 1] - b2 * a1[:, 1]) / det, (a1[:, 0] * b2 - a2[:, 0] * b1) / det])
+        V = V[feasible(V)]
+        if len(V):
+            d = np.sum((V - u_nom) ** 2, axis=1)
+            j = np.argmin(d)
+            if d[j] < d_best:
+                best = V[j]
+    return best.copy()
 
 
 def clip_speed(u: np.ndarray, max_speed: float) -> np.ndarray:

@@ -72,6 +72,38 @@ def test_projection_is_feasible_and_no_worse_than_zero(u, seed, m):
         assert np.linalg.norm(X - u, axis=1).min() >= np.linalg.norm(v - u) - 1e-7
 
 
+def every_candidate(u_nom, G, b):
+    """The projection by checking every candidate (line projections and vertices) against every row."""
+    scale = 1.0 + np.abs(b) + np.linalg.norm(G, axis=1) * np.linalg.norm(u_nom)
+    tol = 1e-9 * scale
+    if np.all(G @ u_nom <= b + tol):
+        return u_nom
+    nn = np.einsum("ij,ij->i", G, G)
+    cands = [u_nom - ((G @ u_nom - b) / nn)[:, None] * G]
+    I, J = np.triu_indices(len(G), 1)
+    det = G[I, 0] * G[J, 1] - G[I, 1] * G[J, 0]
+    good = np.abs(det) > 1e-12
+    I, J, det = I[good], J[good], det[good]
+    cands.append(np.column_stack([(b[I] * G[J, 1] - b[J] * G[I, 1]) / det, (G[I, 0] * b[J] - G[J, 0] * b[I]) / det]))
+    C = np.vstack(cands)
+    C = C[np.all(C @ G.T <= b + tol, axis=1)]
+    return C[np.argmin(np.sum((C - u_nom) ** 2, axis=1))] if len(C) else np.zeros(2)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), m=st.integers(2, 90), ties=st.booleans())
+def test_nearest_first_search_gives_the_every_candidate_answer(seed, m, ties):
+    # as many rows as a 9-vehicle fleet's filter_points (3 points against 24 others and the fence); with
+    # ``ties``, rows repeat (the same neighbour seen from two points), so candidates tie in distance
+    rng = np.random.default_rng(seed)
+    G = rng.normal(size=(m, 2))
+    b = rng.uniform(0.0, 2.0, m)
+    if ties:
+        G, b = np.vstack([G, G[: m // 2]]), np.concatenate([b, b[: m // 2]])
+    u = rng.uniform(-5, 5, 2)
+    assert np.array_equal(project_halfplanes(u, G, b), every_candidate(u, G, b))
+
+
 def test_free_agent_is_untouched_and_outside_agent_may_come_back():
     limits = SafetyLimits(dt=0.05, max_speed=1.0, min_separation=0.2, fence=fence_from_vertices(SQUARE))
     u = filter_agent(np.array([0.7, 0.7]), np.array([0.3, -0.2]), np.array([[0.1, 0.1]]), limits)
