@@ -45,3 +45,17 @@ def test_coverage_cells_keys_are_plain_ints() -> None:
     cells = cov.cells(random_configuration(cov.region, 9, seed=3))
     assert cells and all(type(i) is int and type(j) is int for i, j in cells), {type(k) for p in cells for k in p}
     assert all(isinstance(v, np.ndarray) for v in cells.values())
+
+
+MATHS = ("scipy", "numba", "shapely")
+
+
+def test_the_maths_is_loaded_only_by_what_uses_it() -> None:
+    # ``import covphoto`` names its classes lazily: the console script and ``covphoto sim`` start without
+    # scipy, numba and shapely (1.2 s of imports), and the names still resolve to the same objects
+    code = ("import sys, covphoto, covphoto.cli, sim.cli; loaded = [m for m in %r if m in sys.modules]; "
+            "assert not loaded, loaded; from covphoto import Region; from covphoto.region import Region as R; "
+            "assert Region is R and 'shapely' in sys.modules; assert 'plan' in dir(covphoto); "
+            "import pytest; pytest.raises(AttributeError, getattr, covphoto, 'nothing')" % (MATHS,))
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
