@@ -63,6 +63,7 @@ def test_agents_over_mavproxy_reach_the_centralised_h_h(n, mavproxy, monkeypatch
     assert res.converged
     cov = build_coverage(cfg)
     h_dec, h_cen = cov.evaluate(F).H_h, cov.evaluate(Fc).H_h
+    print(f"six agents H_h {h_dec:.2f}, centralised {h_cen:.2f}, ratio {h_dec / h_cen:.3f}")
     assert h_dec <= 1.03 * h_cen, (h_dec, h_cen)
 
 
