@@ -498,9 +498,20 @@ def run(args: argparse.Namespace) -> int:
             raise InputError("--signing-key must be 32 bytes (64 hex digits)")
     _setup_logging()
     coverage = build_coverage(cfg)
+    from mission.compute import RemoteCoverage
+
+    # numpy off this process's GIL, so the stream stays on time; made before the link's threads start, so
+    # the worker is forked with the maths imported rather than spawned to import it again (mission.compute)
+    compute = RemoteCoverage(coverage)
+    log.info("agent: coverage worker %s", {"fork": "forked", "spawn": "spawned"}.get(compute.start_method,
+                                                                                      compute.start_method))
     clock = MonotonicClock()
     stop = threading.Event()
-    link = MavLink(url, source_component=191, signing_key=key)
+    try:
+        link = MavLink(url, source_component=191, signing_key=key)
+    except BaseException:
+        compute.close()
+        raise
     try:
         vehicle = MavlinkVehicle(link, args.system_id, origin=cfg.origin, clock=clock)
         table = NeighbourTable(link, args.system_id, clock)
@@ -517,17 +528,13 @@ def run(args: argparse.Namespace) -> int:
             origin = vehicle.state().home
             log.warning("agent: no origin given: using our own home; every agent must be given the same origin")
         from covphoto import recording
-        from mission.compute import RemoteCoverage
 
-        compute = RemoteCoverage(coverage)  # numpy off this process's GIL: the stream stays on time
-        try:
-            with stop_on_signals(stop):
-                with recording.open(args, "covphoto", "agent") as rec:
-                    res = run_agent(cfg, compute, vehicle, table, origin, clock=clock, stop=stop, recorder=rec)
-        finally:
-            compute.close()
+        with stop_on_signals(stop):
+            with recording.open(args, "covphoto", "agent") as rec:
+                res = run_agent(cfg, compute, vehicle, table, origin, clock=clock, stop=stop, recorder=rec)
         vehicle.close()
     finally:
+        compute.close()
         link.close()
     if args.json:
         print(json.dumps(res.to_dict()))

@@ -93,12 +93,21 @@ class RemoteCoverage:
     Parameters
     ----------
     coverage : covphoto.Coverage
-        Sent once to the worker (spawned, so no threads are forked).
+        Sent once to the worker.
+
+    Notes
+    -----
+    The worker is forked while this process has one thread (``covphoto agent`` makes it before it opens its
+    link): it starts with the maths already imported.  Otherwise it is spawned, because a fork copies the
+    locks other threads hold; a spawned worker imports scipy, shapely and numba and loads the kernels, 2 s of
+    CPU, which six agents starting at once on two cores pay six times over.
     """
 
     def __init__(self, coverage: Any) -> None:
         self.local = coverage
-        ctx = multiprocessing.get_context("spawn")
+        fork = threading.active_count() == 1 and "fork" in multiprocessing.get_all_start_methods()
+        ctx = multiprocessing.get_context("fork" if fork else "spawn")
+        self.start_method = ctx.get_start_method()
         with _terminal_signals_ignored():
             # Ignored signals stay ignored across exec, so the worker and multiprocessing's resource
             # tracker are born deaf to a terminal's SIGINT / SIGHUP (the tracker ignores only SIGINT and

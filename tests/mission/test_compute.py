@@ -20,6 +20,7 @@ pytestmark = pytest.mark.skipif(not hasattr(signal, "SIGHUP"), reason="POSIX sig
 # A parent that keeps the worker busy with controller steps, as the fleet loop does, and turns
 # SIGINT / SIGHUP into a clean stop through mission.fly.stop_on_signals.
 PARENT = textwrap.dedent("""
+    import sys
     import threading
 
     import numpy as np
@@ -32,8 +33,10 @@ PARENT = textwrap.dedent("""
     def main():
         cov = Coverage(Region.rectangle(0, 0, 4, 4), GaussianMixture([], [], [], floor=1.0), radius=1.0,
                        resolution=40)
+        if "--thread" in sys.argv:  # as in a process whose links already run: the worker is spawned
+            threading.Thread(target=threading.Event().wait, daemon=True).start()
         remote = RemoteCoverage(cov)
-        print("worker", remote.worker_pid(), flush=True)
+        print("worker", remote.worker_pid(), remote.start_method, flush=True)
         stop = threading.Event()
         P = np.array([[1.0, 1.0], [3.0, 1.2], [2.0, 3.0]])
         with stop_on_signals(stop):
@@ -50,15 +53,21 @@ PARENT = textwrap.dedent("""
 
 
 
-def _start(tmp_path):
+#: How the worker starts: forked from a process with one thread, spawned from one with more.
+STARTS = {"fork": [], "spawn": ["--thread"]}
+
+
+def _start(tmp_path, start="fork"):
     script = tmp_path / "parent.py"
     script.write_text(PARENT)
     # a session of its own, so that signalling its process group is what a terminal does to `covphoto fly`
-    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)
+    proc = subprocess.Popen([sys.executable, str(script), *STARTS[start]], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
     line = proc.stdout.readline()
     assert line.startswith("worker"), proc.stderr.read()
-    return proc, int(line.split()[1])
+    _, pid, method = line.split()
+    assert method == start
+    return proc, int(pid)
 
 
 def _alive(pid: int) -> bool:
@@ -73,9 +82,10 @@ def _alive(pid: int) -> bool:
         return True
 
 
+@pytest.mark.parametrize("start", list(STARTS))
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGHUP])
-def test_a_signal_to_the_process_group_stops_cleanly_without_a_worker_traceback(tmp_path, sig):
-    proc, _ = _start(tmp_path)
+def test_a_signal_to_the_process_group_stops_cleanly_without_a_worker_traceback(tmp_path, sig, start):
+    proc, _ = _start(tmp_path, start)
     try:
         time.sleep(0.5)  # a few controller steps in flight
         os.killpg(proc.pid, sig)
@@ -88,8 +98,9 @@ def test_a_signal_to_the_process_group_stops_cleanly_without_a_worker_traceback(
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
 
 
-def test_the_worker_ends_when_its_parent_is_killed(tmp_path):
-    proc, worker = _start(tmp_path)
+@pytest.mark.parametrize("start", list(STARTS))
+def test_the_worker_ends_when_its_parent_is_killed(tmp_path, start):
+    proc, worker = _start(tmp_path, start)
     try:
         assert _alive(worker)
         proc.kill()
