@@ -503,8 +503,7 @@ def run(args: argparse.Namespace) -> int:
     # numpy off this process's GIL, so the stream stays on time; made before the link's threads start, so
     # the worker is forked with the maths imported rather than spawned to import it again (mission.compute)
     compute = RemoteCoverage(coverage)
-    log.info("agent: coverage worker %s", {"fork": "forked", "spawn": "spawned"}.get(compute.start_method,
-                                                                                      compute.start_method))
+    log.info("agent: coverage worker started by %s", compute.start_method)
     clock = MonotonicClock()
     stop = threading.Event()
     try:
