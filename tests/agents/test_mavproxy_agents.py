@@ -46,11 +46,13 @@ def flight(n: int, seed: int):
 
 
 @pytest.mark.slow
-# six agents in the default run, on the worker that flies the PX4 fleets, one fleet after another
-# (tests/conftest.py): in a fresh-clone CI rehearsal run in one process, as its first test, they once agreed on
-# two capture slots 7.8 s apart; now they never share the cores with a PX4 fleet.  Three agents: extended (50 s,
-# the same property with fewer neighbours).
-@pytest.mark.parametrize("n", [pytest.param(6, marks=pytest.mark.agents6),
+# Not in the default run: what this flight proves is proven there by two cheaper tests.  The H_h six agents
+# reach against the centralised fleet is a property of the control and the agreement, checked on virtual time
+# by test_virtual_agents.py (the same run_agent, mission file, start and emulator; 16 s of one core against 50 s
+# of the whole machine here).  Six agent processes over MAVProxy in real time -- their start, the routing,
+# every neighbour heard, the refined stage, the agreed capture on real clocks -- are flown by the kill drill
+# below, which then goes on with five.  Run both with: pytest -m extended tests/agents.
+@pytest.mark.parametrize("n", [pytest.param(6, marks=[pytest.mark.agents6, pytest.mark.extended]),
                                pytest.param(3, marks=pytest.mark.extended)])
 def test_agents_over_mavproxy_reach_the_centralised_h_h(n, mavproxy, monkeypatch):
     cfg, layout, kw = flight(n, seed=1)
@@ -76,6 +78,8 @@ def test_five_agents_recover_when_one_is_killed(mavproxy):
     alive = [k for k in range(6) if k != 2]
     F = check_agents(run, cfg, alive)
     for k in alive:
+        # every one of the six was heard (the killed one before it was lost)
+        assert run.results[k]["neighbours"] == sorted(set(range(1, 7)) - {k + 1}), run.results[k]["neighbours"]
         log = run.logs[k]
         assert "sys3 left; back to stage 1 with 5" in log, log[-3000:]
         # after the loss they converged again, the refinement included, on five
