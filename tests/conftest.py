@@ -4,9 +4,12 @@
 - ``px4_sitl``: real PX4 SITL instances (``tests/px4sitl.py``), skipped with the reason where PX4 is absent;
   the tests that use them (and the six-agent flights) share one pytest-xdist worker, and each has the
   machine to itself while it flies (marker ``machine``, ``tests/machine_lock.py``).
+- The coverage kernels are compiled into numba's disk cache once, in the background, as the session starts.
 """
 
 import os
+import subprocess
+import sys
 import tempfile
 
 import pytest
@@ -17,6 +20,36 @@ from px4sitl import Px4Sitl, px4_dir, skip_reason
 # made by the controlling pytest process before it starts its xdist workers, which inherit it
 if "COVPHOTO_RUNS_DIR" not in os.environ:
     os.environ["COVPHOTO_RUNS_DIR"] = tempfile.mkdtemp(prefix="covphoto-test-runs-")
+
+
+#: Compiles the four coverage kernels into numba's disk cache, as any earlier run of the console script has.
+WARM_KERNELS = """
+from covphoto import Coverage, GaussianMixture, Region, random_configuration, raster
+raster.enable_disk_cache()
+cov = Coverage(Region.rectangle(0, 0, 6, 6), GaussianMixture.preset("phi1"), 2.0, resolution=40)
+P = random_configuration(cov.region, 6, seed=1)
+cov.evaluate(P); cov.control_agent(P[0], P[1:])
+cov.smoothed_h_gradient(P, 0.01); cov.smoothed_h_gradient_agent(P[0], P[1:], 0.01)
+"""
+_warm: list[subprocess.Popen] = []
+
+
+def pytest_sessionstart(session):
+    """On a fresh checkout (CI's) the first fleet of agent processes would each compile the kernels at once,
+    inside a test that holds the machine (9 s more for six agents, 8.5 s of CPU each against 6 s): one process
+    compiles them first, while the workers collect.  Only the controlling process starts it; a process that
+    starts before it is done compiles for itself, as before."""
+    if not hasattr(session.config, "workerinput"):
+        _warm.append(subprocess.Popen([sys.executable, "-c", WARM_KERNELS], stdout=subprocess.DEVNULL,
+                                      stderr=subprocess.PIPE, text=True))
+
+
+def pytest_sessionfinish(session):
+    for proc in _warm:
+        _, err = proc.communicate()
+        reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+        if proc.returncode != 0 and reporter is not None:  # the tests are unaffected, only slower: say so
+            reporter.write_line(f"\nconftest: compiling the kernels failed ({proc.returncode}): {err[-500:]}")
 
 
 def pytest_collection_modifyitems(config, items):
