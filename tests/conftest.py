@@ -2,8 +2,8 @@
 
 - Recordings that commands write by default go to a temporary folder, not the checkout.
 - ``px4_sitl``: real PX4 SITL instances (``tests/px4sitl.py``), skipped with the reason where PX4 is absent;
-  the tests that use them (and the six-agent flights) share one pytest-xdist worker, and each has the
-  machine to itself while it flies (marker ``machine``, ``tests/machine_lock.py``).
+  the tests that use them share one pytest-xdist worker, and each has the machine to itself while it flies
+  (marker ``machine``, ``tests/machine_lock.py``).
 - The coverage kernels are compiled into numba's disk cache once, in the background, as the session starts.
 """
 
@@ -53,13 +53,17 @@ def pytest_sessionfinish(session):
 
 
 def pytest_collection_modifyitems(config, items):
-    """The PX4 SITL tests and the six-agent flights run one after another on one pytest-xdist worker
-    (``--dist loadgroup``): PX4 locks its instance numbers machine-wide, and each of these flies a fleet of
-    real processes in real time, so two at once would fight for the instances and the cores; and while one
-    flies, the other worker waits (marker ``machine``)."""
+    """The PX4 SITL tests run one after another on one pytest-xdist worker (``--dist loadgroup``): PX4 locks
+    its instance numbers machine-wide, and each flies real autopilots in real time, so two at once would
+    fight for the instances and the cores; and while one flies, the other worker waits (marker ``machine``).
+
+    The six agent processes of the kill drill share the machine with the other worker's tests, as every
+    other real-time test does: beside a loop of the heaviest virtual-time tests it passed 3 of 3 runs in
+    54-55.5 s against 50 s alone, and holding the machine cost the suite that whole time on one core.  The
+    six-agent flight whose H_h is compared (extended) is marked ``machine`` itself: sharing, it once missed
+    its 3 % bound."""
     for item in items:
-        if (item.get_closest_marker("px4") is not None or item.get_closest_marker("agents6") is not None
-                or "px4_sitl" in getattr(item, "fixturenames", ())):
+        if item.get_closest_marker("px4") is not None or "px4_sitl" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.xdist_group("fleets"))
             item.add_marker(pytest.mark.machine)
 

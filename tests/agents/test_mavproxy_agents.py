@@ -52,7 +52,7 @@ def flight(n: int, seed: int):
 # of the whole machine here).  Six agent processes over MAVProxy in real time -- their start, the routing,
 # every neighbour heard, the refined stage, the agreed capture on real clocks -- are flown by the kill drill
 # below, which then goes on with five.  Run both with: pytest -m extended tests/agents.
-@pytest.mark.parametrize("n", [pytest.param(6, marks=[pytest.mark.agents6, pytest.mark.extended]),
+@pytest.mark.parametrize("n", [pytest.param(6, marks=[pytest.mark.agents6, pytest.mark.extended, pytest.mark.machine]),
                                pytest.param(3, marks=pytest.mark.extended)])
 def test_agents_over_mavproxy_reach_the_centralised_h_h(n, mavproxy, monkeypatch):
     cfg, layout, kw = flight(n, seed=1)
