@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-import threading
 from pathlib import Path
 
 import numpy as np
@@ -21,58 +20,9 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 from agents import capture_spread, centralised, min_pair_distance, mission_file  # noqa: E402
-from virtual_fleet import virtual_vehicles, warm_kernels  # noqa: E402
+from virtual_fleet import fly_virtual_agents  # noqa: E402
 
 TIMEOUT_S = 150.0
-
-
-class _Network:
-    """Every vehicle's link, as one agent hears them (MAVProxy's fan-out): ``subscribe_all`` on each."""
-
-    def __init__(self, links) -> None:
-        self.links = links
-
-    def subscribe_all(self, handler) -> None:
-        for lk in self.links:
-            lk.subscribe_all(handler)
-
-
-def fly_virtual_agents(cfg, layout: np.ndarray, monkeypatch, sim_kw=None) -> list:
-    """One ``run_agent`` thread per vehicle of a memory-transport SimFleet at ``layout``: their AgentResults."""
-    from mission.agent import NeighbourTable, run_agent
-    from mission.config import build_coverage
-    from mission.vehicle import GeoPoint
-
-    coverage = build_coverage(cfg)
-    warm_kernels(cfg, coverage, layout)
-    n = len(layout)
-    results: list = [None] * n
-    errors: list[BaseException] = []
-    with virtual_vehicles(layout, monkeypatch, sim_kw=sim_kw, stream_rate_hz=max(cfg.rate_hz, 10.0)) as (
-            vehicles, fleet, clock):
-        origin = GeoPoint(*fleet.home)
-        cfg = cfg.with_overrides(origin=origin, backend="pymavlink")
-        net = _Network([v.link for v in vehicles])
-        stop = threading.Event()
-
-        def agent(k: int) -> None:
-            try:
-                table = NeighbourTable(net, vehicles[k].system_id, clock)
-                # every agent's coverage is its own, as each process's is
-                results[k] = run_agent(cfg, build_coverage(cfg), vehicles[k], table, origin, clock=clock,
-                                       stop=stop, utc_offset=1e9)
-            except BaseException as exc:  # noqa: BLE001 (reported by the test)
-                errors.append(exc)
-                stop.set()
-
-        threads = [threading.Thread(target=agent, args=(k,), daemon=True) for k in range(n)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join(600)
-        stop.set()
-    assert not errors, errors
-    return results
 
 
 @pytest.mark.slow

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import threading
 from pathlib import Path
 
 import numpy as np
@@ -18,57 +17,26 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 from flying import PHI1_6M, fast_mission_file  # noqa: E402
-from virtual_fleet import virtual_vehicles, warm_kernels  # noqa: E402
+from virtual_fleet import fly_virtual_agents  # noqa: E402
 
 from covphoto import GaussianMixture  # noqa: E402
-
-
-class _Network:
-    """Every vehicle's link, as one agent hears them (MAVProxy's fan-out): ``subscribe_all`` on each."""
-
-    def __init__(self, links) -> None:
-        self.links = links
-
-    def subscribe_all(self, handler) -> None:
-        for lk in self.links:
-            lk.subscribe_all(handler)
 
 
 @pytest.mark.slow
 def test_two_learning_agents_fly_the_emulator_learn_and_capture_together(monkeypatch, tmp_path):
     from covphoto.commands.fly import _renderer
-    from mission.agent import NeighbourTable, run_agent
     from mission.config import build_coverage
     from mission.fly import build_config, configure, sim_layout
     from mission.learning import InlineExecutor
-    from mission.vehicle import GeoPoint
 
     ap = argparse.ArgumentParser()
     configure(ap)
     cfg = build_config(ap.parse_args([fast_mission_file(tmp_path / "m.toml"), "--density", "learn"]))
     layout = sim_layout(cfg, 2, seed=1)
     coverage = build_coverage(cfg)
-    warm_kernels(cfg, coverage, layout)
-    results: list = [None, None]
     sim_kw = {"renderer": _renderer("mission", cfg, 200, 0), "image_dir": str(tmp_path / "images")}
-    with virtual_vehicles(layout, monkeypatch, sim_kw=sim_kw, stream_rate_hz=max(cfg.rate_hz, 10.0)) as (
-            vehicles, fleet, clock):
-        origin = GeoPoint(*fleet.home)
-        cfg = cfg.with_overrides(origin=origin, backend="pymavlink")
-        net = _Network([v.link for v in vehicles])
-        stop = threading.Event()
-
-        def agent(k: int) -> None:
-            v = vehicles[k]
-            table = NeighbourTable(net, v.system_id, clock)
-            results[k] = run_agent(cfg, coverage, v, table, origin, clock=clock, stop=stop, utc_offset=1e9,
-                                   learning_executor=InlineExecutor())
-
-        threads = [threading.Thread(target=agent, args=(k,), daemon=True) for k in range(2)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join(600)
+    results = fly_virtual_agents(cfg, layout, monkeypatch, sim_kw=sim_kw, coverage=coverage,
+                                 learning_executor=InlineExecutor())
     assert all(r is not None for r in results)
     truth = GaussianMixture.from_dict(PHI1_6M)
     for r in results:

@@ -278,6 +278,18 @@ def virtual_vehicles(layout: np.ndarray, monkeypatch: Any, *, sim_kw: dict | Non
         fleet.stop()
 
 
+class AgentNetwork:
+    """Every vehicle's link as one agent hears them (MAVProxy's fan-out: each vehicle's messages, never
+    another agent's), for :class:`mission.agent.NeighbourTable`: ``subscribe_all`` on each link."""
+
+    def __init__(self, links: Sequence[Any]) -> None:
+        self.links = list(links)
+
+    def subscribe_all(self, handler: Callable[[Any], Any]) -> None:
+        for lk in self.links:
+            lk.subscribe_all(handler)
+
+
 def warm_kernels(cfg: MissionConfig, coverage: Any, layout: np.ndarray) -> None:
     """Compile the coverage kernels before a flight on virtual time.
 
@@ -294,6 +306,51 @@ def warm_kernels(cfg: MissionConfig, coverage: Any, layout: np.ndarray) -> None:
         if not warm.advance():
             break
     coverage.evaluate(P)
+
+
+def fly_virtual_agents(cfg: MissionConfig, layout: np.ndarray, monkeypatch: Any, *, sim_kw: dict | None = None,
+                       coverage: Any = None, **agent_kw: Any) -> list:
+    """One ``run_agent`` thread per vehicle of a memory-transport SimFleet at ``layout``, each with its own
+    pymavlink backend and NeighbourTable on an :class:`AgentNetwork`: their AgentResults, in layout order.
+
+    ``coverage``: one Coverage every agent shares; by default each agent builds its own from ``cfg``, as each
+    process does.  ``agent_kw`` goes to ``run_agent`` (``learning_executor``, ...).  The first exception an
+    agent raises stops the others and is raised here.
+    """
+    from mission.agent import NeighbourTable, run_agent
+    from mission.config import build_coverage
+    from mission.vehicle import GeoPoint
+
+    warm_kernels(cfg, coverage if coverage is not None else build_coverage(cfg), layout)
+    n = len(layout)
+    results: list = [None] * n
+    errors: list[BaseException] = []
+    with virtual_vehicles(layout, monkeypatch, sim_kw=sim_kw, stream_rate_hz=max(cfg.rate_hz, 10.0)) as (
+            vehicles, fleet, clock):
+        origin = GeoPoint(*fleet.home)
+        cfg = cfg.with_overrides(origin=origin, backend="pymavlink")
+        net = AgentNetwork([v.link for v in vehicles])
+        stop = threading.Event()
+
+        def agent(k: int) -> None:
+            try:
+                table = NeighbourTable(net, vehicles[k].system_id, clock)
+                cov = coverage if coverage is not None else build_coverage(cfg)
+                results[k] = run_agent(cfg, cov, vehicles[k], table, origin, clock=clock, stop=stop,
+                                       utc_offset=1e9, **agent_kw)
+            except BaseException as exc:  # noqa: BLE001 (raised below, in the test's thread)
+                errors.append(exc)
+                stop.set()
+
+        threads = [threading.Thread(target=agent, args=(k,), daemon=True) for k in range(n)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(600)
+        stop.set()
+    if errors:
+        raise errors[0]
+    return results
 
 
 def fly_virtual(cfg: MissionConfig, layout: np.ndarray, monkeypatch: Any, *, sim_kw: dict | None = None,
