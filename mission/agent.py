@@ -264,7 +264,7 @@ def run_agent(cfg: Any, coverage: Any, vehicle: Any, neighbours: NeighbourTable,
     cycle = 0
     runner = Runner(vehicle, cfg.altitude if altitude is None else altitude,
                     Timeouts(takeoff=cfg.step_timeout_s + 10, offboard=cfg.step_timeout_s / 2), clock,
-                    capture=cfg.capture)
+                    capture=cfg.capture, stop=stop)
     limits = SafetyLimits(dt=1.0 / cfg.rate_hz, max_speed=cfg.max_speed,
                           min_separation=cfg.min_separation + cfg.margin, fence=fence_from_vertices(cfg.vertices),
                           gamma=min(1.0, cfg.barrier_rate / cfg.rate_hz))
@@ -307,8 +307,9 @@ def run_agent(cfg: Any, coverage: Any, vehicle: Any, neighbours: NeighbourTable,
     if not runner.connect() or stop.is_set():
         if learning is not None:
             learning.close()
-        return AgentResult(vehicle.name, None, False, runner.error or "interrupted", runner.step.value, False, [],
-                           [], min_sep, clock.now() - t0, runner.events,
+        # never armed: on the ground (a stop before take-off exits 130, as the fleet's does)
+        return AgentResult(vehicle.name, None, False, "interrupted" if stop.is_set() else runner.error,
+                           runner.step.value, vehicle.state().landed, [], [], min_sep, clock.now() - t0, runner.events,
                            (Outcome.ABORTED if stop.is_set() else Outcome.FAILED).value)
     thin_streams(vehicle)
     if learning is not None and not runner.camera:

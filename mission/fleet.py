@@ -162,8 +162,8 @@ class Fleet:
         self.clock = clock or MonotonicClock()
         self.stop = stop or threading.Event()
         self.timeouts = timeouts or Timeouts(takeoff=config.step_timeout_s + 10, offboard=config.step_timeout_s / 2)
-        self.runners = [Runner(v, config.altitude_of(k), self.timeouts, self.clock, capture=config.capture)
-                        for k, v in enumerate(vehicles)]
+        self.runners = [Runner(v, config.altitude_of(k), self.timeouts, self.clock, capture=config.capture,
+                               stop=self.stop) for k, v in enumerate(vehicles)]
         # a plain f(P) -> U (fixed targets, as `covphoto compare --fly` flies) is a one-stage controller
         self.controller = as_controller(controller) if controller is not None else FleetController(
             compute, config.gain, config.max_speed, config.controller, config.refine_softness, config.refine_speed,
@@ -273,13 +273,15 @@ class Fleet:
         final: dict[str, list[float] | None] = {}
         held_names: list[str] = []
         try:
-            if len(ok) < 2:
+            if self.stop.is_set():  # before every vehicle was heard: nothing flew, the outcome stays "interrupted"
+                log.warning("mission: stopped before take-off")
+            elif len(ok) < 2:
                 outcome, reason = Outcome.FAILED, f"only {len(ok)} vehicle(s) connected"
                 log.error("mission: %s, not flying", reason)
             elif cameras.refuse:
                 outcome, reason = Outcome.FAILED, cameras.refuse
                 log.error("mission: %s", reason)
-            elif not self.stop.is_set():
+            else:
                 # every vehicle holds in position until the whole fleet is up: each enters OFFBOARD as soon as
                 # it is up, on a position setpoint at its take-off point's xy (PX4's AUTO.LOITER after the
                 # take-off drifted 0.5-0.65 m off its target; a zero-velocity OFFBOARD drifts metres)

@@ -48,6 +48,7 @@ from mission.vehicle import (
     Vehicle,
     VehicleError,
     VehicleState,
+    VehicleStopped,
     VehicleTimeout,
 )
 
@@ -305,15 +306,20 @@ class MavlinkVehicle(LocalFrame, Vehicle):
     def _request_message(self, msg_id: int) -> None:
         self._send_command(512, msg_id)  # MAV_CMD_REQUEST_MESSAGE
 
-    def connect(self, timeout: float) -> None:
+    def connect(self, timeout: float, stop: threading.Event | None = None) -> None:
+        stopped = stop.is_set if stop is not None else (lambda: False)
         log.info("%s: waiting for heartbeat on %s", self._name, self.link.url)
-        if not wait_until(self.clock, lambda: self.state().connected, timeout):
+        if not wait_until(self.clock, lambda: self.state().connected or stopped(), timeout):
             raise VehicleTimeout(f"{self._name}: no heartbeat within {timeout:g} s")
+        if stopped():
+            raise VehicleStopped(f"{self._name}: stopped while waiting for its heartbeat")
         log.info("%s: heartbeat (%s), waiting for a valid position", self._name, self.state().mode)
         start = self.clock.now()
         deadline = start + timeout
         next_req = start
         while not self.state().position_valid:
+            if stopped():
+                raise VehicleStopped(f"{self._name}: stopped while waiting for a valid position")
             now = self.clock.now()
             if now >= deadline:
                 raise VehicleTimeout(f"{self._name}: no valid position (LOCAL_POSITION_NED + GPS_GLOBAL_ORIGIN) "

@@ -46,6 +46,7 @@ from mission.vehicle import (
     Vehicle,
     VehicleError,
     VehicleState,
+    VehicleStopped,
     VehicleTimeout,
 )
 
@@ -232,7 +233,7 @@ class MavsdkVehicle(LocalFrame, Vehicle):
             relative_alt=c.position.relative_altitude_m, position=pos,
             quaternion=None if q is None else (q.w, q.x, q.y, q.z), file_url=c.file_url or "")
 
-    async def _connect(self, timeout: float) -> None:
+    async def _connect(self, timeout: float, stopped=lambda: False) -> None:
         from mavsdk.asyncio.plugins.action import ActionAsync
         from mavsdk.asyncio.plugins.camera import CameraAsync
         from mavsdk.asyncio.plugins.offboard import OffboardAsync
@@ -246,6 +247,8 @@ class MavsdkVehicle(LocalFrame, Vehicle):
                     self.system = s
                     break
             else:
+                if stopped():
+                    raise VehicleStopped(f"{self._name}: stopped while waiting for MAVSDK system {self.system_id}")
                 if time.monotonic() > deadline:
                     raise VehicleTimeout(f"{self._name}: no autopilot with system id {self.system_id} "
                                          f"on {self.url} within {timeout:g} s")
@@ -310,9 +313,10 @@ class MavsdkVehicle(LocalFrame, Vehicle):
                 self._offset_cache = None
             return
 
-    def connect(self, timeout: float) -> None:
+    def connect(self, timeout: float, stop: threading.Event | None = None) -> None:
+        stopped = stop.is_set if stop is not None else (lambda: False)
         log.info("%s: waiting for MAVSDK system %d on %s", self._name, self.system_id, self.url)
-        self.runtime.run(self._connect(timeout), timeout + 5.0)
+        self.runtime.run(self._connect(timeout, stopped), timeout + 5.0)
         if self.home_offset is None:
             try:
                 self.runtime.run(self._gps_origin(min(timeout, 10.0)), min(timeout, 10.0) + 2.0)
@@ -323,8 +327,10 @@ class MavsdkVehicle(LocalFrame, Vehicle):
                             self._name)
                 with self._lock:
                     self._home_fallback = True
-        if not wait_until(self.clock, lambda: self.state().position_valid, timeout):
+        if not wait_until(self.clock, lambda: self.state().position_valid or stopped(), timeout):
             raise VehicleTimeout(f"{self._name}: no valid position within {timeout:g} s")
+        if stopped():
+            raise VehicleStopped(f"{self._name}: stopped while waiting for a valid position")
         s = self.state()
         log.info("%s: position valid at %s (frame tied %s)", self._name, np.round(s.position, 3).tolist(),
                  "by configuration" if self.home_offset is not None else

@@ -23,13 +23,14 @@ from __future__ import annotations
 
 import enum
 import logging
+import threading
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from mission.clock import Clock, MonotonicClock
-from mission.vehicle import Vehicle, VehicleError
+from mission.vehicle import Vehicle, VehicleError, VehicleStopped
 
 log = logging.getLogger("mission")
 
@@ -95,6 +96,8 @@ class Runner:
     #: region xy where it took off (read on the ground before arming): the supervisor flies it back there
     #: before the landing (mission.supervisor, phase RETURNING)
     home_xy: np.ndarray | None = None
+    #: the mission's stop request: set while the vehicle is still being waited for, it ends the wait at once
+    stop: threading.Event | None = None
 
     @property
     def name(self) -> str:
@@ -121,7 +124,13 @@ class Runner:
         """Wait for heartbeat and a valid position."""
         self._to(Step.CONNECTING, "waiting for heartbeat and a valid position")
         try:
-            self.vehicle.connect(self.timeouts.connect)
+            self.vehicle.connect(self.timeouts.connect, stop=self.stop)
+        except VehicleStopped as exc:
+            # asked to stop: not a fault of the vehicle, so said as what it is, not logged as an error
+            self.error, self.step = f"not connected: {exc}", Step.FAILED
+            self.events.append(f"stopped: {exc}")
+            log.info("%s: stopped before it was connected", self.name)
+            return False
         except VehicleError as exc:
             self._fail(f"not connected: {exc}")
             return False

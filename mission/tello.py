@@ -54,8 +54,8 @@ import numpy as np
 from mission.clock import Clock, MonotonicClock, wait_on, wait_until
 from mission.tello_link import TelloChannel, TelloError, TelloLink, TelloRefused, TelloTimeout
 from mission.tello_pose import MissionPadPose, MocapMavlinkPose, MocapUdpJsonPose, PadLocation, Pose, PoseSource
-from mission.vehicle import (CaptureRecord, CommandDenied, Phase, Vehicle, VehicleError, VehicleState, VehicleTimeout,
-                             as_velocity)
+from mission.vehicle import (CaptureRecord, CommandDenied, Phase, Vehicle, VehicleError, VehicleState, VehicleStopped,
+                             VehicleTimeout, as_velocity)
 
 log = logging.getLogger(__name__)
 
@@ -306,7 +306,7 @@ class TelloVehicle(Vehicle):
         except TelloTimeout as exc:
             raise VehicleTimeout(str(exc)) from None
 
-    def connect(self, timeout: float) -> None:
+    def connect(self, timeout: float, stop: threading.Event | None = None) -> None:
         deadline = self.clock.now() + timeout
         self._note(f"entering SDK mode at {self.channel.address[0]}:{self.channel.address[1]}")
         while True:
@@ -314,6 +314,8 @@ class TelloVehicle(Vehicle):
                 self._command("command", retries=0)
                 break
             except VehicleTimeout:
+                if stop is not None and stop.is_set():
+                    raise VehicleStopped(f"{self.name}: stopped while waiting for a reply to 'command'") from None
                 if self.clock.now() >= deadline:
                     raise VehicleTimeout(f"{self.name}: no reply to 'command' within {timeout:g} s") from None
         link = self.channel.link

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import abc
 import enum
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -45,6 +46,10 @@ class VehicleError(RuntimeError):
 
 class VehicleTimeout(VehicleError):
     """A step was not confirmed within its timeout."""
+
+
+class VehicleStopped(VehicleError):
+    """A wait given up because the caller asked to stop (its ``stop`` event was set: a signal, a request)."""
 
 
 class CommandDenied(VehicleError):
@@ -252,13 +257,22 @@ class Vehicle(abc.ABC):
         """The latest snapshot (non-blocking)."""
 
     @abc.abstractmethod
-    def connect(self, timeout: float) -> None:
+    def connect(self, timeout: float, stop: threading.Event | None = None) -> None:
         """Wait for the first heartbeat and a valid position.
+
+        Parameters
+        ----------
+        timeout : float
+            Seconds to wait for each of them.
+        stop : threading.Event, optional
+            Set by the caller to give the wait up at once (a stop signal while nothing is heard).
 
         Raises
         ------
         VehicleTimeout
             If no heartbeat or no valid position within ``timeout`` seconds.
+        VehicleStopped
+            If ``stop`` was set first.
         """
 
     def set_origin(self, origin: GeoPoint) -> None:

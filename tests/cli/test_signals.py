@@ -62,3 +62,34 @@ def test_off_the_main_thread_it_catches_nothing():
     t.start()
     t.join()
     assert seen == [before, []] and not stop.is_set()
+
+
+def test_sigterm_while_an_agent_waits_for_its_vehicle_stops_it_at_once():
+    """``covphoto agent`` with nothing on its link: SIGTERM ends the wait for the first heartbeat there and
+    then (it used to take effect only at the 20 s connect timeout); exit 130, nothing flew."""
+    import json
+    import socket
+
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "covphoto.cli", "agent", "--connect", f"udpin://127.0.0.1:{port}", "--system-id", "1",
+         "--region", "0,0,6,6", "--radius", "2", "--origin", "47.397742,8.545594,488", "--json", "--no-rrd"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    seen = ""
+    while "waiting for heartbeat on" not in seen:
+        line = proc.stderr.readline()
+        if not line:
+            break
+        seen += line
+    assert "waiting for heartbeat on" in seen, seen
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, (proc.returncode, err[-2000:])
+    res = json.loads(out.strip().splitlines()[-1])
+    assert res["outcome"] == "aborted" and res["reason"] == "interrupted", res
+    # the stop ended the wait (a wait that ran out would say "no heartbeat within 20 s")
+    assert any("stopped while waiting for its heartbeat" in e for e in res["events"]), res["events"]
+    assert "Traceback" not in err

@@ -118,6 +118,24 @@ def test_timeout_is_not_converged_holds_and_lands_everyone(monkeypatch, tmp_path
     assert exit_status(result.outcome, all(v["landed"] for v in result.vehicles.values())) == EXIT_TIMEOUT
 
 
+def test_a_stop_while_a_vehicle_is_still_silent_ends_the_wait_at_once(monkeypatch):
+    """A stop request (SIGINT / SIGTERM) while the fleet still waits for a vehicle's first heartbeat ends that
+    wait then, not at the connect timeout: nothing took off, and the outcome is "interrupted"."""
+    import sim
+
+    stop = threading.Event()
+    cfg = fast_mission()
+    result, _, _ = fly_virtual(cfg, sim_layout(cfg, 2, seed=0), monkeypatch, stop=stop,
+                                   sim_kw={"faults": {1: sim.Faults(die_at=0.0)}}, at=[(2.0, lambda f: stop.set())])
+    assert result.outcome is Outcome.ABORTED and result.reason == "interrupted", (result.outcome, result.reason)
+    assert exit_status(result.outcome, all(v["landed"] for v in result.vehicles.values())) == 130
+    silent = result.vehicles["sys2"]
+    assert any("stopped while waiting for its heartbeat" in e for e in silent["events"]), silent["events"]
+    assert not any(v["armed"] for v in result.vehicles.values())
+    # the connect timeout is 20 s of this clock: the wait ended at the stop, 2 s in
+    assert result.duration_s < 10.0, result.duration_s
+
+
 def test_stop_request_holds_and_lands_everyone(monkeypatch):
     """What SIGINT / SIGTERM set (mission.fly.stop_on_signals): the real signal is test_fly_sim's."""
     stop = threading.Event()
