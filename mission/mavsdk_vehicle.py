@@ -296,18 +296,27 @@ class MavsdkVehicle(LocalFrame, Vehicle):
             self._tasks.append(loop.create_task(self._watch(gen, fold)))
         self._connected = await s.is_connected()
 
-    async def _gps_origin(self, timeout: float) -> None:
-        """PX4's GPS_GLOBAL_ORIGIN (the EKF origin), asked until it answers or ``timeout``."""
+    async def _gps_origin(self, timeout: float, stopped=lambda: False) -> None:
+        """PX4's GPS_GLOBAL_ORIGIN (the EKF origin), asked until it answers, ``timeout`` or ``stopped()``."""
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline and not self._closed:
+        while time.monotonic() < deadline and not self._closed and not stopped():
+            ask = asyncio.ensure_future(self.telemetry.get_gps_global_origin())
+            given_up = time.monotonic() + 1.5
             try:
-                o = await asyncio.wait_for(self.telemetry.get_gps_global_origin(), 1.5)
-            except asyncio.CancelledError:
-                raise
-            except Exception as exc:  # TelemetryError, a timeout: not set yet
-                log.debug("%s: GPS global origin not yet (%r)", self._name, exc)
+                # each request waits in 0.1 s slices so that a stop ends it at once, not after 1.5 s
+                while not ask.done() and time.monotonic() < given_up and not stopped():
+                    await asyncio.wait({ask}, timeout=0.1)
+            finally:
+                if not ask.done():
+                    ask.cancel()
+            if not ask.done():
+                continue
+            if ask.cancelled() or ask.exception() is not None:  # TelemetryError: not set yet
+                log.debug("%s: GPS global origin not yet (%r)", self._name,
+                          None if ask.cancelled() else ask.exception())
                 await asyncio.sleep(0.5)
                 continue
+            o = ask.result()
             with self._lock:
                 self._local_origin = GeoPoint(o.latitude_deg, o.longitude_deg, o.altitude_m)
                 self._offset_cache = None
@@ -319,9 +328,11 @@ class MavsdkVehicle(LocalFrame, Vehicle):
         self.runtime.run(self._connect(timeout, stopped), timeout + 5.0)
         if self.home_offset is None:
             try:
-                self.runtime.run(self._gps_origin(min(timeout, 10.0)), min(timeout, 10.0) + 2.0)
+                self.runtime.run(self._gps_origin(min(timeout, 10.0), stopped), min(timeout, 10.0) + 2.0)
             except VehicleError:
                 pass
+            if stopped():
+                raise VehicleStopped(f"{self._name}: stopped while waiting for the GPS global origin")
             if self._local_origin is None:
                 log.warning("%s: no GPS global origin: tying the frame through the first home position",
                             self._name)

@@ -104,7 +104,9 @@ def home_position(v: Any, lk: Link, now: float) -> Any | None:
                                        int((now - v.boot) * 1e6))
 
 
-def gps_global_origin(v: Any, lk: Link, now: float) -> Any:
+def gps_global_origin(v: Any, lk: Link, now: float) -> Any | None:
+    if not v.origin_set:  # never had GPS: PX4's EKF has no global origin yet
+        return None
     lat, lon, alt = v.origin.to_e7(v.start_east, v.start_north, 0.0)
     return lk.mav.gps_global_origin_encode(lat, lon, alt, int((now - v.boot) * 1e6))
 

@@ -198,7 +198,7 @@ class Vehicle:
         self.camera = CameraComponent(self._capture_pose) if o.camera else None
         self._t_phys = now
         self._dt = 1.0 / o.rate
-        self._origin_sent = False
+        self._origin_set = False
         self._reported: tuple | None = None
         self._out: list[tuple[int, bytes, tuple[str, int]]] = []
         self.statustexts: list[tuple[float, int, str]] = []
@@ -240,6 +240,11 @@ class Vehicle:
     @gps_ok.setter
     def gps_ok(self, ok: bool) -> None:
         self.commander.gps_ok = bool(ok)
+
+    @property
+    def origin_set(self) -> bool:
+        """True once the EKF origin (GPS_GLOBAL_ORIGIN) is set: at the first update with GPS, then for good."""
+        return self._origin_set
 
     @property
     def battery(self) -> float:
@@ -592,8 +597,8 @@ class Vehicle:
         while self._t_phys + dt <= now:
             self._t_phys += dt
             self._step(dt, self._t_phys)
-        if not self._origin_sent:  # PX4 announces its EKF origin when it is set
-            self._origin_sent = True
+        if not self._origin_set and self.gps_ok:  # PX4 announces its EKF origin when it is set (GPS needed)
+            self._origin_set = True
             self._emit_all(lambda lk: telemetry.gps_global_origin(self, lk, now))
         c = self.commander
         if c.home_changed:  # and its home, whenever it changes

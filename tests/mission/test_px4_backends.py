@@ -201,3 +201,43 @@ def test_capture_mavlink_refuses_to_take_off_when_a_vehicle_has_no_camera(monkey
     assert "no MAVLink camera on sys2" in result.reason
     for v in result.vehicles.values():
         assert v["armed"] is False and v["landed"] is True  # nobody took off
+
+
+def test_a_stop_while_mavsdk_asks_for_the_ekf_origin_ends_the_wait_at_once():
+    """A vehicle without GPS has no EKF origin, so MAVSDK's connect asks for GPS_GLOBAL_ORIGIN for up to
+    10 s; a stop (SIGTERM, Ctrl-C) during that wait ends it at once, as it does in every other wait of
+    connect.  Real time: mavsdk_server is a real process."""
+    import threading
+    import time
+
+    from mission.vehicle import VehicleStopped
+
+    with sim.SimFleet(1, layout=LAYOUT[:1], gcs_port=False, faults={0: sim.Faults(gps_ok=False)}) as fleet:
+        (v,), close = _open(fleet, "mavsdk")
+        stop = threading.Event()
+        ended: list[tuple[float, BaseException | None]] = []
+
+        def connect() -> None:
+            try:
+                v.connect(20.0, stop)
+                ended.append((time.monotonic(), None))
+            except BaseException as exc:  # noqa: BLE001 - the test reads it
+                ended.append((time.monotonic(), exc))
+
+        worker = threading.Thread(target=connect, daemon=True)
+        try:
+            worker.start()
+            found_by = time.monotonic() + 15.0
+            while v.system is None and time.monotonic() < found_by:
+                time.sleep(0.05)
+            assert v.system is not None, "MAVSDK did not discover the emulated vehicle"
+            time.sleep(0.5)  # connect is now asking for the origin (it would go on for 9.5 s more)
+            stopped_at = time.monotonic()
+            stop.set()
+            worker.join(15.0)
+        finally:
+            close()
+    (at, exc), = ended
+    assert isinstance(exc, VehicleStopped), exc
+    assert "GPS global origin" in str(exc)
+    assert at - stopped_at < 5.0  # 0.1 s slices; before, it ran to the 10 s limit

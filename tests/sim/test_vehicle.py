@@ -154,6 +154,22 @@ def test_gps_global_origin_is_announced_at_boot_and_is_the_origin_of_local_posit
     assert len(b.take("GPS_GLOBAL_ORIGIN")) == 1
 
 
+def test_a_vehicle_without_gps_has_no_global_origin_until_gps_comes_and_keeps_it_after():
+    b = Bench(**EXACT)
+    b.v.gps_ok = False
+    b.run(5.0)
+    assert not b.take("GPS_GLOBAL_ORIGIN")
+    assert (b.command(ml.MAV_CMD_REQUEST_MESSAGE, ml.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
+            == ml.MAV_RESULT_TEMPORARILY_REJECTED)
+    b.v.gps_ok = True
+    b.inbox.clear()
+    b.run(0.1)
+    assert len(b.take("GPS_GLOBAL_ORIGIN")) == 1  # announced once it is set
+    b.v.gps_ok = False  # PX4 keeps its EKF origin through a GPS loss
+    assert b.command(ml.MAV_CMD_REQUEST_MESSAGE, ml.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN) == ml.MAV_RESULT_ACCEPTED
+    assert len(b.take("GPS_GLOBAL_ORIGIN")) == 1
+
+
 # ----------------------------------------------------------------------------- take-off, landing, modes
 def test_takeoff_climbs_to_mis_takeoff_alt_then_holds_and_lands_and_disarms():
     b = Bench(params={"COM_DISARM_LAND": 1.0})
