@@ -26,21 +26,16 @@ def fast_mission(**kw) -> MissionConfig:
     return default_mission().with_overrides(**{**FAST, **kw})
 
 
-def fly_centralised(cfg: MissionConfig, layout: np.ndarray, backend: str = "pymavlink", *, sim_kw=None, at=(),
+def fly_centralised(cfg: MissionConfig, layout: np.ndarray, backend: str = "pymavlink", *, sim_kw=None,
                     **fleet_kw):
-    """Fly ``cfg`` with a Fleet over a SimFleet started at ``layout``; returns (FleetResult, SimFleet).
-
-    ``at``: ``[(seconds, fn(sim_fleet)), ...]`` fault drills run on timers during the flight.
-    """
+    """Fly ``cfg`` with a Fleet over a SimFleet started at ``layout`` in real time; returns (FleetResult,
+    SimFleet).  Fault drills at set moments fly on virtual time instead (``virtual_fleet.fly_virtual``)."""
     import sim
     from mission.backends import open_vehicles
     from mission.clock import MonotonicClock
     from mission.fleet import Fleet
 
     with sim.SimFleet(len(layout), layout=layout, gcs_port=False, **(sim_kw or {})) as fleet:
-        timers = [threading.Timer(t, fn, (fleet,)) for t, fn in at]
-        for tm in timers:
-            tm.start()
         vcs = tuple(VehicleConfig(f"udpin://127.0.0.1:{e.client_port}", e.sysid) for e in fleet.endpoints)
         cfg = cfg.with_overrides(vehicles=vcs, origin=GeoPoint(*fleet.home), backend=backend)
         clock = MonotonicClock()
@@ -48,8 +43,6 @@ def fly_centralised(cfg: MissionConfig, layout: np.ndarray, backend: str = "pyma
         try:
             return Fleet(vehicles, cfg, build_coverage(cfg), clock=clock, **fleet_kw).run(), fleet
         finally:
-            for tm in timers:
-                tm.cancel()
             close()
 
 
