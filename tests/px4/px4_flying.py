@@ -36,6 +36,7 @@ class Flight:
     log: str
     measured: Measured
     wall_s: float
+    sensor_faults: dict[int, list[str]]  # PX4 SIH saying its own simulated sensors gave no data, per system id
 
 
 def px4_target(px4) -> tuple[list[str], int]:
@@ -82,11 +83,31 @@ def fly(target: tuple[list[str], int], backend: str, *extra: str, timeout: float
             raise
         o = cfg.origin
         measured = obs.measure((o.lat, o.lon, o.alt), cfg.vertices, cfg.altitude, coverage_until=until)
+        faults = obs.sensor_faults()
     try:
         parsed = json.loads(out) if out.strip() else None
     except json.JSONDecodeError:
         parsed = None
-    return Flight(proc.returncode, parsed, err, measured, time.monotonic() - t0)
+    return Flight(proc.returncode, parsed, err, measured, time.monotonic() - t0, faults)
+
+
+def fly_on_fresh_px4(px4_sitl, backend: str, *extra: str, during_on=None, **kw) -> Flight:
+    """:func:`fly` on a fresh three-vehicle PX4 SITL fleet (the ``px4_sitl`` fixture), once more on another
+    fresh fleet if PX4 SIH said its own simulated sensors gave no data (README, Known limits: a failsafe
+    landing that says nothing of covphoto); a second such loss is returned like any other flight.
+
+    ``during_on(px4)`` gives the ``during`` drill for that fleet (a drill may kill one of its instances).
+    """
+    for attempt in (1, 2):
+        px4 = px4_sitl(3, **FLEET)
+        during = None if during_on is None else during_on(px4)
+        f = fly(px4_target(px4), backend, *extra, during=during, **kw)
+        if not f.sensor_faults or attempt == 2:
+            return f
+        print(f"attempt 1: PX4 reported its own sensors failing ({f.sensor_faults}); flying again on a fresh "
+              "fleet")
+        px4.stop()
+    raise AssertionError("unreachable")
 
 
 def wait_in_log(proc, text: str, timeout: float) -> str:

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from px4_flying import FLEET, MISSION, fly, grid_beaten, px4_target, summary, wait_in_log  # noqa: E402
+from px4_flying import MISSION, fly_on_fresh_px4, grid_beaten, summary, wait_in_log  # noqa: E402
 
 from mission.config import load_mission  # noqa: E402
 
@@ -65,10 +65,9 @@ def _every_vehicle_down(out) -> bool:
 
 @pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
 def test_three_px4_vehicles_converge_apart_inside_q_and_land(px4_sitl, backend):
-    px4 = px4_sitl(3, **FLEET)
     # the altitude is judged over the coverage phase, up to the convergence: not through the return over the
     # take-off points that follows it (0.33-0.35 m there in a CI rehearsal and a bench flight)
-    f = fly(px4_target(px4), backend, coverage_ends="mission: converged after")
+    f = fly_on_fresh_px4(px4_sitl, backend, coverage_ends="mission: converged after")
     why = summary(f)
     assert f.out is not None, why
     assert f.returncode == 0 and f.out["converged"] is True, why
@@ -85,15 +84,16 @@ def test_three_px4_vehicles_converge_apart_inside_q_and_land(px4_sitl, backend):
 
 
 def test_px4_kill_drill_drops_the_vehicle_reports_it_lost_and_the_rest_reconverge(px4_sitl):
-    px4 = px4_sitl(3, **FLEET)
+    def kill_in_flight(px4):
+        def drill(proc, obs):
+            head = wait_in_log(proc, "mission: t=", 120.0)  # the coverage loop runs
+            time.sleep(5.0)
+            px4.kill(2)
+            return head
 
-    def kill_in_flight(proc, obs):
-        head = wait_in_log(proc, "mission: t=", 120.0)  # the coverage loop runs
-        time.sleep(5.0)
-        px4.kill(2)
-        return head
+        return drill
 
-    f = fly(px4_target(px4), "pymavlink", during=kill_in_flight)
+    f = fly_on_fresh_px4(px4_sitl, "pymavlink", during_on=kill_in_flight)
     why = summary(f)
     assert f.out is not None, why
     lost = f.out["vehicles"]["sys3"]
@@ -109,15 +109,13 @@ def test_px4_kill_drill_drops_the_vehicle_reports_it_lost_and_the_rest_reconverg
 
 
 def test_px4_sigint_holds_and_lands_everyone(px4_sitl):
-    px4 = px4_sitl(3, **FLEET)
-
     def interrupt(proc, obs):
         head = wait_in_log(proc, "mission: t=", 120.0)
         time.sleep(3.0)
         proc.send_signal(signal.SIGINT)
         return head
 
-    f = fly(px4_target(px4), "pymavlink", during=interrupt)
+    f = fly_on_fresh_px4(px4_sitl, "pymavlink", during_on=lambda px4: interrupt)
     why = summary(f)
     assert f.out is not None, why
     assert f.out["converged"] is False and f.returncode == 130, why
