@@ -50,6 +50,7 @@ from mission.vehicle import (
     VehicleState,
     VehicleStopped,
     VehicleTimeout,
+    stop_requested,
 )
 
 log = logging.getLogger(__name__)
@@ -307,7 +308,7 @@ class MavlinkVehicle(LocalFrame, Vehicle):
         self._send_command(512, msg_id)  # MAV_CMD_REQUEST_MESSAGE
 
     def connect(self, timeout: float, stop: threading.Event | None = None) -> None:
-        stopped = stop.is_set if stop is not None else (lambda: False)
+        stopped = stop_requested(stop)
         log.info("%s: waiting for heartbeat on %s", self._name, self.link.url)
         if not wait_until(self.clock, lambda: self.state().connected or stopped(), timeout):
             raise VehicleTimeout(f"{self._name}: no heartbeat within {timeout:g} s")

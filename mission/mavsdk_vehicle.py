@@ -48,6 +48,7 @@ from mission.vehicle import (
     VehicleState,
     VehicleStopped,
     VehicleTimeout,
+    stop_requested,
 )
 
 log = logging.getLogger(__name__)
@@ -303,27 +304,26 @@ class MavsdkVehicle(LocalFrame, Vehicle):
             ask = asyncio.ensure_future(self.telemetry.get_gps_global_origin())
             given_up = time.monotonic() + 1.5
             try:
-                # each request waits in 0.1 s slices so that a stop ends it at once, not after 1.5 s
+                # the request is awaited in 0.1 s slices so that a stop ends it at once, not after 1.5 s
                 while not ask.done() and time.monotonic() < given_up and not stopped():
                     await asyncio.wait({ask}, timeout=0.1)
+                if not ask.done():
+                    raise asyncio.TimeoutError("no answer within 1.5 s")
+                o = ask.result()
+            except Exception as exc:  # TelemetryError, a timeout: not set yet
+                log.debug("%s: GPS global origin not yet (%r)", self._name, exc)
+                await asyncio.sleep(0.5)
+                continue
             finally:
                 if not ask.done():
                     ask.cancel()
-            if not ask.done():
-                continue
-            if ask.cancelled() or ask.exception() is not None:  # TelemetryError: not set yet
-                log.debug("%s: GPS global origin not yet (%r)", self._name,
-                          None if ask.cancelled() else ask.exception())
-                await asyncio.sleep(0.5)
-                continue
-            o = ask.result()
             with self._lock:
                 self._local_origin = GeoPoint(o.latitude_deg, o.longitude_deg, o.altitude_m)
                 self._offset_cache = None
             return
 
     def connect(self, timeout: float, stop: threading.Event | None = None) -> None:
-        stopped = stop.is_set if stop is not None else (lambda: False)
+        stopped = stop_requested(stop)
         log.info("%s: waiting for MAVSDK system %d on %s", self._name, self.system_id, self.url)
         self.runtime.run(self._connect(timeout, stopped), timeout + 5.0)
         if self.home_offset is None:

@@ -55,7 +55,7 @@ from mission.clock import Clock, MonotonicClock, wait_on, wait_until
 from mission.tello_link import TelloChannel, TelloError, TelloLink, TelloRefused, TelloTimeout
 from mission.tello_pose import MissionPadPose, MocapMavlinkPose, MocapUdpJsonPose, PadLocation, Pose, PoseSource
 from mission.vehicle import (CaptureRecord, CommandDenied, Phase, Vehicle, VehicleError, VehicleState, VehicleStopped,
-                             VehicleTimeout, as_velocity)
+                             VehicleTimeout, as_velocity, stop_requested)
 
 log = logging.getLogger(__name__)
 
@@ -307,6 +307,7 @@ class TelloVehicle(Vehicle):
             raise VehicleTimeout(str(exc)) from None
 
     def connect(self, timeout: float, stop: threading.Event | None = None) -> None:
+        stopped = stop_requested(stop)
         deadline = self.clock.now() + timeout
         self._note(f"entering SDK mode at {self.channel.address[0]}:{self.channel.address[1]}")
         while True:
@@ -314,7 +315,7 @@ class TelloVehicle(Vehicle):
                 self._command("command", retries=0)
                 break
             except VehicleTimeout:
-                if stop is not None and stop.is_set():
+                if stopped():
                     raise VehicleStopped(f"{self.name}: stopped while waiting for a reply to 'command'") from None
                 if self.clock.now() >= deadline:
                     raise VehicleTimeout(f"{self.name}: no reply to 'command' within {timeout:g} s") from None

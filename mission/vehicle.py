@@ -35,6 +35,7 @@ from __future__ import annotations
 import abc
 import enum
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -230,6 +231,11 @@ def as_velocity(velocity: np.ndarray) -> np.ndarray:
     """A region-frame velocity setpoint (2,) m/s; anything non-finite becomes zero (hold)."""
     v = np.asarray(velocity, dtype=float).reshape(2)
     return v if np.all(np.isfinite(v)) else np.zeros(2)
+
+
+def stop_requested(stop: threading.Event | None) -> Callable[[], bool]:
+    """The check a ``connect`` wait polls: ``stop.is_set``, or never for no event."""
+    return stop.is_set if stop is not None else (lambda: False)
 
 
 class Vehicle(abc.ABC):

@@ -68,12 +68,10 @@ def test_sigterm_while_an_agent_waits_for_its_vehicle_stops_it_at_once():
     """``covphoto agent`` with nothing on its link: SIGTERM ends the wait for the first heartbeat there and
     then (it used to take effect only at the 20 s connect timeout); exit 130, nothing flew."""
     import json
-    import socket
 
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
+    from sim import free_udp_ports
+
+    port, = free_udp_ports(1)
     proc = subprocess.Popen(
         [sys.executable, "-m", "covphoto.cli", "agent", "--connect", f"udpin://127.0.0.1:{port}", "--system-id", "1",
          "--region", "0,0,6,6", "--radius", "2", "--origin", "47.397742,8.545594,488", "--json", "--no-rrd"],

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import contextlib
 import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +24,7 @@ from mission.clock import MonotonicClock
 from mission.link import MavLink
 from mission.mavlink_vehicle import CAMERA_COMPONENT, MavlinkVehicle
 from mission.offboard import camera_plan
-from mission.vehicle import GeoPoint, Phase
+from mission.vehicle import GeoPoint, Phase, VehicleStopped
 
 sys.path.insert(0, str(Path(__file__).parent))
 from virtual_fleet import fly_virtual, virtual_vehicles  # noqa: E402

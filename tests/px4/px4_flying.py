@@ -103,11 +103,11 @@ def fly_on_fresh_px4(px4_sitl, backend: str, *extra: str, during_on=None, **kw) 
         during = None if during_on is None else during_on(px4)
         f = fly(px4_target(px4), backend, *extra, during=during, **kw)
         if not f.sensor_faults or attempt == 2:
-            return f
+            break
         print(f"attempt 1: PX4 reported its own sensors failing ({f.sensor_faults}); flying again on a fresh "
               "fleet")
         px4.stop()
-    raise AssertionError("unreachable")
+    return f
 
 
 def wait_in_log(proc, text: str, timeout: float) -> str:
