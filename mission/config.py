@@ -21,7 +21,8 @@ A complete example lives in ``mission/examples/mission.toml``.  Sections:
                    the mission altitude; r is then the footprint's inscribed circle (no ``coverage.radius``)
 ``[safety]``       ``max_speed``, ``min_separation``, ``margin``, ``barrier_rate`` (1/s: how
                    fast a pair may use up its separation slack; keep it well below
-                   1 / (velocity lag) so real vehicles do not overshoot)
+                   1 / (velocity lag) so real vehicles do not overshoot), ``fence_tolerance``
+                   (m a vehicle may be measured outside Q before the mission is a breach)
 ``[convergence]``  ``speed_threshold``, ``hold_s``, ``timeout_s``
 ``[battery]``      ``rtl_below``
 ``[tello]``        Tello backend options (:mod:`mission.backends.tello.options`; what they do:
@@ -136,6 +137,8 @@ class MissionConfig:
     min_separation: float = 0.15
     margin: float = 0.05
     barrier_rate: float = 1.0
+    #: how far outside Q a vehicle may be measured before the mission ends in a breach (m)
+    fence_tolerance: float = 0.3
     controller: str = "refined"
     refine_softness: float = 0.05
     refine_speed: float = 0.2
@@ -465,14 +468,16 @@ class _SafetySection(_Section):
     min_separation: float
     margin: float
     barrier_rate: float
+    fence_tolerance: float
 
     @classmethod
     def parse(cls, doc: dict) -> _SafetySection:
-        s = _section(doc, "safety", {"max_speed", "min_separation", "margin", "barrier_rate"})
+        s = _section(doc, "safety", {"max_speed", "min_separation", "margin", "barrier_rate", "fence_tolerance"})
         return cls(max_speed=_num(s, "max_speed", "safety", 0.5, lo=0.0, lo_open=True),
                    min_separation=_num(s, "min_separation", "safety", 0.15, lo=0.0),
                    margin=_num(s, "margin", "safety", 0.05, lo=0.0),
-                   barrier_rate=_num(s, "barrier_rate", "safety", 1.0, lo=0.0, lo_open=True))
+                   barrier_rate=_num(s, "barrier_rate", "safety", 1.0, lo=0.0, lo_open=True),
+                   fence_tolerance=_num(s, "fence_tolerance", "safety", 0.3, lo=0.0))
 
 
 @dataclass(frozen=True)

@@ -307,7 +307,9 @@ def run(args: argparse.Namespace, simulator: Callable[..., Any] | None = None) -
     landed = all(v["landed"] or v["step"] == "dropped" for v in out["vehicles"].values())
     from mission.core.outcome import Outcome, exit_status
 
-    return exit_status(Outcome.ABORTED if stop.is_set() else result.outcome, landed)
+    # a stop by signal says interrupted, unless the separation was breached: that is said first
+    stopped = stop.is_set() and result.outcome is not Outcome.BREACH
+    return exit_status(Outcome.ABORTED if stopped else result.outcome, landed)
 
 
 #: Subfolder that the images taken for learning phi go to, beside the final set.
@@ -415,6 +417,10 @@ def _print_summary(out: dict[str, Any]) -> None:
               f"(uniform grid of {len(out['active'])}: H_h {c['grid_H_h']:.5f})")
     ms = out["min_separation"]
     print(f"  smallest pairwise distance in flight: {ms:.3f} m" if ms is not None else "  no pairwise distance seen")
+    from mission.core.separation import Breach
+
+    for d in out.get("breaches") or []:
+        print(f"  BREACH ({d['kind']}): {Breach(**{**d, 'vehicles': tuple(d['vehicles'])}).describe()}")
     print(f"  captures: {len(out['captures'])}")
     im = out.get("mission", {}).get("imaging")
     if im:

@@ -13,6 +13,10 @@ status  outcome      meaning
 2       refused      the vehicles answered, but the separation cannot hold (take-off points too close,
                      positions less certain than the margin): refused before any vehicle armed
 3       timeout      not converged within the convergence timeout; every vehicle held and landed
+4       breach       two airborne vehicles came closer than the minimum separation, or one went further
+                     outside Q than the fence tolerance, by measured positions, at any moment from the
+                     first take-off to the last touchdown (whatever the control phase's own outcome;
+                     the images are kept)
 130     aborted      stopped by SIGINT / SIGTERM; every vehicle held and landed
 ======  ===========  ==============================================================================
 """
@@ -30,12 +34,14 @@ class Outcome(enum.Enum):
     ABORTED = "aborted"
     FAILED = "failed"
     REFUSED = "refused"
+    BREACH = "breach"
 
 
 EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_INPUT = 2
 EXIT_TIMEOUT = 3
+EXIT_BREACH = 4
 EXIT_ABORTED = 130
 
 
@@ -56,4 +62,13 @@ def exit_status(outcome: Outcome, landed: bool) -> int:
     if not landed:
         return EXIT_FAILED
     return {Outcome.CONVERGED: EXIT_OK, Outcome.TIMEOUT: EXIT_TIMEOUT, Outcome.ABORTED: EXIT_ABORTED,
-            Outcome.FAILED: EXIT_FAILED, Outcome.REFUSED: EXIT_INPUT}[outcome]
+            Outcome.FAILED: EXIT_FAILED, Outcome.REFUSED: EXIT_INPUT, Outcome.BREACH: EXIT_BREACH}[outcome]
+
+
+def judged(outcome: Outcome, breached: bool) -> Outcome:
+    """The mission's outcome once its separation record is read: a breach is never a success.
+
+    A breach outranks every outcome of the control phase (converged, timeout, failed, aborted): it is what
+    an operator must hear first.  Only a vehicle not confirmed landed outranks it (:func:`exit_status`).
+    """
+    return Outcome.BREACH if breached else outcome

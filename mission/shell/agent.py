@@ -40,11 +40,13 @@ from covphoto import recording
 from covphoto.errors import InputError
 from mission.core.agreement import Agreement, AgreementTuning
 from mission.core.controller import AgentController
-from mission.core.outcome import EXIT_FAILED, Outcome, exit_status
-from mission.core.supervisor import Commands, Supervisor, Tuning
-from mission.shell.loop import (ControlLoop, Crew, EventLog, LoopResult, hold_the_rest, land_airborne, learning_for,
-                                position_accuracies, safety_limits, separation_refusal, step_timeouts,
-                                take_off_together)
+from mission.core.outcome import EXIT_FAILED, Outcome, exit_status, judged
+from mission.core.safety import fence_from_vertices
+from mission.core.separation import SeparationRecord
+from mission.core.supervisor import AIRBORNE_M, Commands, Supervisor, Tuning
+from mission.shell.loop import (ControlLoop, Crew, EventLog, FlightStage, LoopResult, SeparationWatch, hold_the_rest,
+                                land_airborne, learning_for, position_accuracies, safety_limits, separation_refusal,
+                                step_timeouts, take_off_together)
 from mission.shell.neighbours import (NEIGHBOUR_TIMEOUT_S, Neighbour, NeighbourTable, mode_age,
                                       neighbour_observations, smoothed_fields)
 from mission.shell.offboard import CameraPlan, Runner, camera_plan
@@ -79,6 +81,12 @@ class AgentResult:
     rx_per_s: float | None = None
     #: ``density = "learn"``: :meth:`mission.shell.learning.InFlightLearning.report` at the end (its own images only)
     learning: dict[str, Any] | None = None
+    #: every breach between our vehicle and a neighbour heard, or of the fence, at its worst
+    breaches: list[dict[str, Any]] = field(default_factory=list)
+    #: furthest our vehicle was measured outside Q (m)
+    max_outside: float = 0.0
+    #: how the control phase itself ended (``outcome`` is that, unless the separation record says breach)
+    control_outcome: str = Outcome.FAILED.value
 
     def to_dict(self) -> dict[str, Any]:
         d = dict(vars(self))
@@ -125,16 +133,34 @@ def agent_tuning(cfg: Any) -> Tuning:
 
 
 class _AgentRecord:
-    """What an agent keeps of its flight beyond the loop's: the neighbours heard, the separation from them,
-    the synchronised capture (agreed and actual UNIX times, the geotag), its own vehicle in the recording."""
+    """What an agent keeps of its flight beyond the loop's: the neighbours heard, the synchronised capture
+    (agreed and actual UNIX times, the geotag), its own vehicle in the recording, and the separation watch's
+    sample (our vehicle and every neighbour heard)."""
 
     def __init__(self, runner: Runner, neighbours: NeighbourTable, origin: Any, clock: Any, recorder: Any,
                  t0: float, utc_offset: float, supervisor: Supervisor) -> None:
         self.runner, self.table, self.origin, self.clock = runner, neighbours, origin, clock
         self.rec, self.t0, self.utc_offset, self.sup = recorder, t0, utc_offset, supervisor
         self.heard: set[int] = set()
-        self.min_separation = float("inf")
         self.capture: dict | None = None
+
+    def sample(self) -> tuple[dict[str, np.ndarray], set[str]]:
+        """Our vehicle's measured position and every neighbour's as heard (GLOBAL_POSITION_INT), and who is up.
+
+        A neighbour is up by its relative altitude or by flying OFFBOARD: PX4 moves its home in the air, so
+        the relative altitude of a vehicle 1 m up can read near zero (the supervisor judges it the same way).
+        """
+        positions, airborne = {}, set()
+        s = self.runner.vehicle.state()
+        if s.position is not None and s.position_valid:
+            positions[self.runner.name] = np.asarray(s.position, float)
+            if (s.altitude or 0.0) > AIRBORNE_M:
+                airborne.add(self.runner.name)
+        for o in neighbour_observations(self.table.fresh(), self.origin, self.clock.now()):
+            positions[o.name] = o.position
+            if (o.altitude or 0.0) > AIRBORNE_M or o.offboard:
+                airborne.add(o.name)
+        return positions, airborne
 
     def others(self, now: float) -> list[Any]:
         """The neighbours heard now, as observations (and remembered as heard)."""
@@ -157,10 +183,6 @@ class _AgentRecord:
                                 alt=None if g is None else g.alt,
                                 position=None if s.position is None else [float(x) for x in s.position], image=None)
         if c.positions and s.position is not None:
-            others = [p for n, p in c.positions.items() if n != v.name]
-            if others:
-                self.min_separation = min(self.min_separation,
-                                          float(np.linalg.norm(np.array(others) - s.position, axis=1).min()))
             self.log_vehicle(now, s)
 
     def log_vehicle(self, now: float, s: Any, speed: float | None = None) -> None:
@@ -252,15 +274,28 @@ def run_agent(cfg: Any, coverage: Any, vehicle: Any, neighbours: NeighbourTable,
                      cameras=cameras.capture_with)
     _warm_refinement(coverage, cfg)
     record = _AgentRecord(runner, neighbours, origin, clock, rec, t0, utc_offset, sup)
+    return _fly_and_land(cfg, sup, runner, cameras, record, learning, clock=clock, stop=stop, t0=t0)
+
+
+def _fly_and_land(cfg: Any, sup: Supervisor, runner: Runner, cameras: CameraPlan, record: _AgentRecord,
+                  learning: Any, *, clock: Any, stop: threading.Event, t0: float) -> AgentResult:
+    """The flight, watched for breaches between our vehicle and every neighbour from take-off to touchdown."""
+    name = runner.name
+    separation = SeparationRecord(cfg.min_separation, fence_from_vertices(cfg.vertices), cfg.fence_tolerance)
+    stage = FlightStage()
+    watch = SeparationWatch(separation, record.sample, clock, t0, stage,
+                            EventLog(record.rec, t0, prefix=name, vehicle=name), among={name}).start()
     flown = LoopResult.ended(Outcome.ABORTED, "interrupted")
     try:
-        flown = _fly(cfg, sup, runner, cameras, record, learning, clock=clock, stop=stop, t0=t0)
+        flown = _fly(cfg, sup, runner, cameras, record, learning, stage, clock=clock, stop=stop, t0=t0)
         flown.held = hold_the_rest([runner], flown.held)
     finally:
         if learning is not None:
             learning.stop()  # whatever ended the flight: the worker's CPU is the landing's
+        stage.name = "landing"
         land_airborne([runner])
-    return _result(runner, flown, record, learning, clock, t0)
+        watch.stop()
+    return _result(runner, flown, record, separation, learning, clock, t0)
 
 
 def _separation_refusal(cfg: Any, runner: Runner, neighbours: NeighbourTable, origin: Any, clock: Any) -> str | None:
@@ -294,13 +329,14 @@ def _warm_refinement(coverage: Any, cfg: Any) -> None:
         coverage.smoothed_h_gradient_agent(v.mean(axis=0), v[:2] * 0.5 + v.mean(axis=0) * 0.5, cfg.refine_softness)
 
 
-def _fly(cfg: Any, sup: Supervisor, runner: Runner, cameras: CameraPlan, record: _AgentRecord, learning: Any, *,
-         clock: Any, stop: threading.Event, t0: float) -> LoopResult:
+def _fly(cfg: Any, sup: Supervisor, runner: Runner, cameras: CameraPlan, record: _AgentRecord, learning: Any,
+         stage: FlightStage, *, clock: Any, stop: threading.Event, t0: float) -> LoopResult:
     """Take off, wait for the neighbours, then the control phase in the fleet's shell."""
     name = runner.name
     if cameras.refuse:
         log.error("%s: %s", name, cameras.refuse)
         return LoopResult.ended(Outcome.FAILED, cameras.refuse)
+    stage.name = "take-off"
     flying = take_off_together([runner], clock, stop)
     if stop.is_set():
         return LoopResult.ended(Outcome.ABORTED, "interrupted")
@@ -314,6 +350,7 @@ def _fly(cfg: Any, sup: Supervisor, runner: Runner, cameras: CameraPlan, record:
         log.error("%s: heard no neighbour in %g s: not flying alone; landing", name, sup.tuning.neighbour_wait_s)
         return LoopResult.ended(Outcome.FAILED, "heard no neighbour")
     log.info("%s: flying with %d neighbours", name, len(nbs))
+    stage.name, stage.supervisor = "control", sup
     crew = Crew({name: runner}, cameras.capture_with, others=record.others, heard_as=record.heard_as,
                 captures=lambda r: _final_count(r, learning))
     loop = ControlLoop(sup, crew, clock=clock, stop=stop, events=EventLog(record.rec, t0, prefix=name, vehicle=name),
@@ -327,8 +364,8 @@ def _final_count(r: Runner, learning: Any) -> int:
     return n if learning is None else learning.final_count(r.name, n)
 
 
-def _result(runner: Runner, flown: LoopResult, record: _AgentRecord, learning: Any, clock: Any,
-            t0: float) -> AgentResult:
+def _result(runner: Runner, flown: LoopResult, record: _AgentRecord, separation: SeparationRecord, learning: Any,
+            clock: Any, t0: float) -> AgentResult:
     """The agent's :class:`AgentResult`, its images and capture report (the recording's last entries too)."""
     vehicle = runner.vehicle
     s = vehicle.state()
@@ -354,10 +391,12 @@ def _result(runner: Runner, flown: LoopResult, record: _AgentRecord, learning: A
                  "image " + str(capture["image"]["index"]) if images else "no image (no camera)")
     p = flown.at_finish.get(vehicle.name) if vehicle.name in flown.held else None
     final = None if p is None else [float(x) for x in p]
-    return AgentResult(vehicle.name, final, flown.outcome is Outcome.CONVERGED, flown.reason, runner.step.value,
-                       s.landed, sorted(record.heard), [c.to_dict() for c in images], record.min_separation,
-                       clock.now() - t0, runner.events, flown.outcome.value, capture,
-                       record.table.received / max(clock.now() - t0, 1e-9), report)
+    outcome = judged(flown.outcome, separation.breached)
+    return AgentResult(vehicle.name, final, outcome is Outcome.CONVERGED, separation.summary() or flown.reason,
+                       runner.step.value, s.landed, sorted(record.heard), [c.to_dict() for c in images],
+                       separation.min_separation, clock.now() - t0, runner.events, outcome.value, capture,
+                       record.table.received / max(clock.now() - t0, 1e-9), report,
+                       [b.to_dict() for b in separation.all_breaches()], separation.max_outside, flown.outcome.value)
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -403,7 +442,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"{res.name}: {res.outcome}" + ("" if res.reason in (res.outcome, "interrupted") else f" ({res.reason})")
               + f", final {res.final}, {len(res.captures)} capture(s), landed={res.landed}"
               + ("" if res.learning is None else f", phi learned from {res.learning['images']} of its own images"))
-    return exit_status(Outcome.ABORTED if stop.is_set() else Outcome(res.outcome), res.landed)
+    outcome = Outcome(res.outcome)
+    return exit_status(Outcome.ABORTED if stop.is_set() and outcome is not Outcome.BREACH else outcome, res.landed)
 
 
 def _agent_config(args: argparse.Namespace) -> tuple[Any, str, bytes | None]:

@@ -13,8 +13,9 @@ control phase:
 - battery below ``rtl_below``: that vehicle returns to launch;
 - ``stop`` (SIGINT / SIGTERM from the CLI): every vehicle holds, then lands.
 
-A monitor thread records every vehicle's state and the smallest measured distance between airborne vehicles
-at 20 Hz, from the first take-off to the last landing.  The backends stream the latest setpoint from their
+A separation watch (:class:`mission.shell.loop.SeparationWatch`) records every vehicle's state and judges the
+measured distances between airborne vehicles, and their distance outside Q, at 20 Hz from the first take-off
+to the last landing: a breach ends the mission in outcome breach, whatever the control phase's own outcome.  The backends stream the latest setpoint from their
 own threads, so a slow controller step never pauses the stream; the loop only updates values.
 """
 
@@ -34,12 +35,13 @@ from mission.backends.vehicle import CaptureRecord, Vehicle
 from mission.config import MissionConfig
 from mission.core.clock import Clock, MonotonicClock
 from mission.core.controller import FleetController
-from mission.core.outcome import Outcome
-from mission.core.safety import min_pairwise_distance
+from mission.core.outcome import Outcome, judged
+from mission.core.safety import fence_from_vertices
+from mission.core.separation import SeparationRecord
 from mission.core.supervisor import AIRBORNE_M, Controller, Supervisor, Tuning, as_controller
-from mission.shell.loop import (Background, ControlLoop, Crew, EventLog, LoopResult, hold_the_rest, land_airborne,
-                                learning_for, parallel, position_accuracies, safety_limits, separation_refusal,
-                                step_timeouts, take_off_together)
+from mission.shell.loop import (Background, ControlLoop, Crew, EventLog, FlightStage, LoopResult, SeparationWatch,
+                                hold_the_rest, land_airborne, learning_for, parallel, position_accuracies,
+                                safety_limits, separation_refusal, step_timeouts, take_off_together)
 from mission.shell.offboard import CameraPlan, Runner, Step, Timeouts, camera_plan
 
 log = logging.getLogger("mission")
@@ -69,6 +71,12 @@ class FleetResult:
     history: list[tuple[float, dict[str, list[float]]]] = field(default_factory=list, repr=False)
     #: ``density = "learn"``: :meth:`mission.shell.learning.InFlightLearning.report` at the end
     learning: dict[str, Any] | None = None
+    #: every breach of the separation or the fence (:class:`mission.core.separation.Breach`), at its worst
+    breaches: list[dict[str, Any]] = field(default_factory=list)
+    #: furthest any airborne vehicle was measured outside Q (m)
+    max_outside: float = 0.0
+    #: how the control phase itself ended (``outcome`` is that, unless the separation record says breach)
+    control_outcome: Outcome = Outcome.FAILED
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -76,6 +84,9 @@ class FleetResult:
             "vehicles": self.vehicles,
             "captures": [c.to_dict() for c in self.captures],
             "min_separation": self.min_separation if np.isfinite(self.min_separation) else None,
+            "breaches": self.breaches,
+            "max_outside": self.max_outside,
+            "control_outcome": self.control_outcome.value,
             "duration_s": self.duration_s,
             "flight_s": self.flight_s,
             "costs": self.costs,
@@ -166,10 +177,11 @@ class Fleet:
                 config, coverage.region, coverage.density, self.controller, executor=learning_executor,
                 recorder=self.rec, t0=self._t0)
         self.limits = safety_limits(config)
-        self.min_separation = float("inf")
+        self.record = SeparationRecord(config.min_separation, fence_from_vertices(config.vertices),
+                                       config.fence_tolerance)
+        self.stage = FlightStage()
         self._texts: dict[str, tuple[str, ...]] = {}
         self._background = Background()
-        self._monitor_stop = threading.Event()
         self._last_pos: dict[str, np.ndarray] = {}
 
     # -- the mission ----------------------------------------------------------------------
@@ -183,8 +195,7 @@ class Fleet:
         if cameras.warning:
             log.warning("mission: %s", cameras.warning)
         origin = self._tie_origin(ok)
-        monitor = threading.Thread(target=self._monitor, name="separation monitor", daemon=True)
-        monitor.start()
+        watch = SeparationWatch(self.record, self._sample, self.clock, t0, self.stage, EventLog(self.rec, t0)).start()
         flown = LoopResult.ended(Outcome.ABORTED, "interrupted")
         final: dict[str, list[float] | None] = {}
         try:
@@ -194,7 +205,7 @@ class Fleet:
             flown.held = hold_the_rest(self.runners, flown.held)
             final = self._held_positions(flown)
         finally:
-            self._land_everyone(monitor)
+            self._land_everyone(watch)
         for r in self.runners:  # the others: where they were last seen
             if r.name not in final:
                 p = self._last_pos.get(r.name)
@@ -246,6 +257,7 @@ class Fleet:
 
     def _fly(self, ok: list[Runner], cameras: CameraPlan) -> LoopResult:
         """Take off together, then the control phase under the supervisor (the one shell, mission.shell.loop)."""
+        self.stage.name = "take-off"
         flying = take_off_together(ok, self.clock, self.stop)
         if flying:
             log.info("mission: %d vehicle(s) up, holding their take-off points in OFFBOARD: starting the "
@@ -260,6 +272,7 @@ class Fleet:
         log.info("mission: flying (gain %g, max speed %g m/s)", cfg.gain, cfg.max_speed)
         # no capture command, and no wait for one, where there is no camera
         sup = Supervisor(self.controller, self.limits, Tuning.from_config(cfg), cameras=cameras.capture_with)
+        self.stage.name, self.stage.supervisor = "control", sup
         crew = Crew({r.name: r for r in flying}, cameras.capture_with, captures=self._captures,
                     background=self._background)
         loop = ControlLoop(sup, crew, clock=self.clock, stop=self.stop, events=EventLog(self.rec, self._t0),
@@ -268,12 +281,12 @@ class Fleet:
                            separation=lambda: self.min_separation)
         return loop.run()
 
-    def _land_everyone(self, monitor: threading.Thread) -> None:
-        """Land everyone airborne, whatever happened; stop the monitor, the worker and the learning."""
+    def _land_everyone(self, watch: SeparationWatch) -> None:
+        """Land everyone airborne, whatever happened; stop the watch, the worker and the learning."""
+        self.stage.name = "landing"
         land_airborne(self.runners)
         self._background.join(timeout=self.timeouts.land + self.timeouts.disarm)
-        self._monitor_stop.set()
-        monitor.join(timeout=1.0)
+        watch.stop()
         self._record_states()  # the final states (landed, disarmed)
         if self._remote is not None:
             self._remote.close()
@@ -294,16 +307,20 @@ class Fleet:
             captures = [c for r in self.runners for c in self.learning.final_records(r.name, r.vehicle.captures())]
         self._record_result(captures, final, active, costs, flown.cycles)
         gaps = [g for g in (stream_gap(r.vehicle) for r in self.runners) if g is not None]
+        outcome, reason = judged(flown.outcome, self.record.breached), self.record.summary() or flown.reason
         result = FleetResult(
             final=final, vehicles={r.name: self._vehicle_summary(r) for r in self.runners}, captures=captures,
             min_separation=self.min_separation, duration_s=self.clock.now() - t0, flight_s=flown.flight_s, costs=costs,
-            converged=flown.outcome is Outcome.CONVERGED, reason=flown.reason, active=active,
-            outcome=flown.outcome, cycles=flown.cycles, late_cycles=flown.late_cycles,
+            converged=outcome is Outcome.CONVERGED, reason=reason, active=active,
+            outcome=outcome, cycles=flown.cycles, late_cycles=flown.late_cycles,
             max_stream_gap_s=max(gaps) if gaps else None,
             origin=None if origin is None else {"lat": origin.lat, "lon": origin.lon, "alt": origin.alt},
-            history=flown.history, learning=None if self.learning is None else self.learning.report())
-        log.info("mission: done in %.1f s (%s); H_h %s, min separation %.3f m, %d captures",
-                 result.duration_s, flown.reason, costs["H_h"], self.min_separation, len(captures))
+            history=flown.history, learning=None if self.learning is None else self.learning.report(),
+            breaches=[b.to_dict() for b in self.record.all_breaches()], max_outside=self.record.max_outside,
+            control_outcome=flown.outcome)
+        log.log(logging.ERROR if self.record.breached else logging.INFO,
+                "mission: done in %.1f s (%s); H_h %s, min separation %.3f m, %d captures",
+                result.duration_s, reason, costs["H_h"], self.min_separation, len(captures))
         return result
 
     def _held_positions(self, flown: LoopResult) -> dict[str, list[float] | None]:
@@ -352,23 +369,25 @@ class Fleet:
                 self.rec.log_event(t, text, "INFO", vehicle=r.name, kind="statustext")
             self._texts[r.name] = msgs
 
-    def _monitor(self) -> None:
-        """Record the smallest pairwise distance among airborne, not-dropped vehicles, at 20 Hz."""
-        while not self._monitor_stop.is_set():
-            self._record_states()
-            pts = []
-            for r in self.runners:
-                if r.step in (Step.DROPPED, Step.IDLE, Step.CONNECTING):
-                    continue
-                s = r.vehicle.state()
-                if s.position_valid and s.connected:
-                    self._last_pos[r.name] = s.position
-                    if s.altitude > AIRBORNE_M:
-                        pts.append(s.position)
-            if len(pts) >= 2:
-                self.min_separation = min(self.min_separation, min_pairwise_distance(np.array(pts)))
-            # on the injected clock, so a fleet on virtual time is sampled at 20 Hz of its own time
-            self.clock.sleep(0.05)
+    @property
+    def min_separation(self) -> float:
+        """The smallest distance measured so far between two airborne vehicles (m)."""
+        return self.record.min_separation
+
+    def _sample(self) -> tuple[dict[str, np.ndarray], set[str]]:
+        """The separation watch's sample: every vehicle heard and valid (dropped ones aside), and which are up;
+        the states go into the recording on the way."""
+        self._record_states()
+        positions, airborne = {}, set()
+        for r in self.runners:
+            if r.step in (Step.DROPPED, Step.IDLE, Step.CONNECTING):
+                continue
+            s = r.vehicle.state()
+            if s.position_valid and s.connected:
+                self._last_pos[r.name] = positions[r.name] = s.position
+                if s.altitude > AIRBORNE_M:
+                    airborne.add(r.name)
+        return positions, airborne
 
     def _record_result(self, captures: list[CaptureRecord], final: dict[str, list[float] | None],
                        active: list[str], costs: dict[str, float | None], cycles: int) -> None:

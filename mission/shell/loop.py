@@ -363,6 +363,84 @@ def separation_refusal(cfg: Any, homes: dict[str, np.ndarray], accuracies: dict[
     # the accuracy first: where it is short, the take-off points' measured distances mean little either
     return accuracy_refusal(accuracies, cfg.min_separation, cfg.margin) or homes_refusal(homes, cfg.min_separation)
 
+# -- the separation guarantee, watched from the first take-off to the last touchdown -------------
+
+
+class FlightStage:
+    """What the mission is doing now, for the separation record: the shell names each step of its story.
+
+    While the control phase runs (``name == "control"`` with its ``supervisor`` set) the supervisor's phase
+    says it: control, hold, capture, return.
+    """
+
+    IN_CONTROL = {SupervisorPhase.FLYING: "control", SupervisorPhase.SETTLING: "hold",
+                  SupervisorPhase.CAPTURING: "capture", SupervisorPhase.RETURNING: "return",
+                  SupervisorPhase.DONE: "hold"}
+
+    def __init__(self) -> None:
+        self.name = "on the ground"
+        self.supervisor: Supervisor | None = None
+
+    def __call__(self) -> str:
+        if self.name == "control" and self.supervisor is not None:
+            return self.IN_CONTROL[self.supervisor.phase]
+        return self.name
+
+
+class SeparationWatch:
+    """Feeds a :class:`~mission.core.separation.SeparationRecord` at 20 Hz of the mission's clock, on a thread.
+
+    ``sample()`` returns the measured positions of the vehicles heard and which of them are airborne; a
+    breach is said the moment it begins (an ERROR event, in the log and the recording), and again at its
+    worst in the mission's result.
+
+    Parameters
+    ----------
+    record : SeparationRecord
+    sample : callable
+        ``sample() -> (dict of str to numpy.ndarray, set of str)``.
+    clock : Clock
+    t0 : float
+        The mission's start on ``clock``.
+    stage : callable
+        ``stage() -> str``, what the mission is doing (:class:`FlightStage`).
+    events : EventLog
+    among : set of str, optional
+        Judge only pairs with one of these (an agent: its own vehicle).
+    """
+
+    PERIOD_S = 0.05
+
+    def __init__(self, record: Any, sample: Callable[[], tuple[dict[str, np.ndarray], set[str]]], clock: Clock,
+                 t0: float, stage: Callable[[], str], events: EventLog, among: set[str] | None = None) -> None:
+        self.record, self.sample, self.clock, self.t0 = record, sample, clock, t0
+        self.stage, self.events, self.among = stage, events, among
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="separation watch", daemon=True)
+
+    def start(self) -> SeparationWatch:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop watching, after one last sample (the touchdown)."""
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        self.once()
+
+    def once(self) -> None:
+        now = self.clock.now()
+        positions, airborne = self.sample()
+        for b in self.record.sample(now - self.t0, self.stage(), positions, airborne, self.among):
+            self.events(Event(now, f"{b.kind} breached: {b.describe()}", "ERROR", "breach",
+                              b.vehicles[0] if len(b.vehicles) == 1 else None))
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.once()
+            # on the injected clock, so a fleet on virtual time is sampled at 20 Hz of its own time
+            self.clock.sleep(self.PERIOD_S)
+
 
 # -- the launch and the finish, around the loop -----------------------------------------------
 
