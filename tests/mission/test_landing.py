@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mission.backends.px4.landing import DESCENT, Descent, entry_hold_xy, fly_descent
+from mission.backends.px4.landing import CLIMB, DESCENT, Climb, Descent, entry_hold_xy, fly_climb, fly_descent
 
 
 class SleepyClock:
@@ -89,6 +89,29 @@ def test_descent_times_out():
     v.advance = lambda dt: None
     done, t = _fly(v, timeout=5.0)
     assert not done and t == pytest.approx(5.0, abs=0.1)
+
+
+def test_the_climb_raises_its_setpoint_steadily_from_above_the_ground_to_the_altitude():
+    """The take-off is flown in OFFBOARD on setpoints too (AUTO.TAKEOFF holds only zero horizontal velocity:
+    0.5-0.7 m of sideways drift in the climb, PX4 SITL and emulator alike)."""
+    v = Climber(0.0)
+    clock = SleepyClock(v.advance)
+    v.clock = clock
+    assert fly_climb(clock, CLIMB, 3.0, v.set_altitude, lambda: v.alt, 30.0)
+    alts = [a for _, a in v.setpoints]
+    assert alts[0] == pytest.approx(CLIMB.start_m) and alts[-1] == pytest.approx(3.0) and max(alts) <= 3.0
+    steps = [(a1 - a0) / (t1 - t0) for (t0, a0), (t1, a1) in zip(v.setpoints, v.setpoints[1:]) if t1 > t0]
+    assert min(steps) >= 0.0 and max(steps) <= CLIMB.speed + 1e-9
+    assert clock.t == pytest.approx(CLIMB.duration(3.0), abs=0.1)
+    assert Climb(speed=2.0).altitude(3.0, 10.0) == 3.0 and Climb().altitude(0.3, 0.0) == 0.3
+
+
+def test_a_climb_out_of_time_says_so():
+    v = Climber(0.0)
+    clock = SleepyClock(v.advance)
+    v.clock = clock
+    assert not fly_climb(clock, CLIMB, 3.0, v.set_altitude, lambda: v.alt, 1.0)
+    assert v.setpoints[-1][1] < 3.0
 
 
 def test_a_vehicle_on_the_ground_needs_no_descent():

@@ -212,16 +212,24 @@ def measure_tracks(tracks_in: list[Track], origin: tuple[float, float, float], v
 
     # altitude above the take-off point: the AMSL altitude of the fixes before the first arming
     alt_err, offboard_s = 0.0, 0.0
-    # the coverage phase begins once every vehicle is in OFFBOARD (each enters it as soon as it is up and holds
-    # its take-off point there until the last one is up)
-    firsts = [t[_in_mode(t, modes, "OFFBOARD")] for t, _, modes in tracks.values()]
-    all_in = max((float(f[0]) for f in firsts if len(f)), default=float("inf"))
+    # the coverage phase begins once every vehicle is up in OFFBOARD: each climbs in OFFBOARD from the ground (or
+    # enters it once up, after an AUTO.TAKEOFF) and holds its take-off point there until the last one is up
+    ground_alt: dict[int, float] = {}
+    up_at: list[float] = []
     for k, (t, lla, modes) in tracks.items():
         armed_at = next((tm for tm, _, armed in modes if armed), None)
         ground = lla[t < armed_at, 2] if armed_at is not None else lla[:, 2]
         if not len(ground):
             continue
-        z0 = float(np.median(ground[-20:]))
+        ground_alt[k] = z0 = float(np.median(ground[-20:]))
+        up = _in_mode(t, modes, "OFFBOARD") & (np.abs(lla[:, 2] - z0 - altitude) <= UP_WITHIN_M)
+        if up.any():
+            up_at.append(float(t[up][0]))
+    all_in = max(up_at, default=float("inf"))
+    for k, (t, lla, modes) in tracks.items():
+        if k not in ground_alt:
+            continue
+        z0 = ground_alt[k]
         # the coverage phase: OFFBOARD until the landing descent starts (covphoto descends in OFFBOARD)
         off = _in_mode(t, modes, "OFFBOARD")
         vz = next(tr.vz for tr in tracks_in if tr.sysid == k)
@@ -265,6 +273,11 @@ def measure_tracks(tracks_in: list[Track], origin: tuple[float, float, float], v
                 closest = (f"systems {keys[a]} and {keys[b]} at t={grid[j] - t_first:.1f} s, at "
                            f"{np.round(pa[j], 2).tolist()} / {np.round(pb[j], 2).tolist()}, modes {modes}")
     return Measured(sep, outside, alt_err, offboard_s, {k: len(v[0]) for k, v in tracks.items()}, closest, sep_nl)
+
+
+#: A vehicle is up once its altitude above its take-off point is this close to the target (the take-off's own
+#: tolerance, 0.2 m, plus GLOBAL_POSITION_INT's altitude noise).
+UP_WITHIN_M = 0.3
 
 
 def _descent_start(t: np.ndarray, vz: np.ndarray, off: np.ndarray, rate: float = 0.4, window: float = 1.0) -> float:

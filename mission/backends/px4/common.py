@@ -26,7 +26,7 @@ import numpy as np
 
 from mission.core.clock import Clock, MonotonicClock, wait_until
 from mission.backends.frame import LocalFrame, geodetic_to_enu, ned_to_region
-from mission.backends.px4.landing import DESCENT, entry_hold_xy, fly_descent
+from mission.backends.px4.landing import CLIMB, DESCENT, entry_hold_xy, fly_climb, fly_descent
 from mission.backends.vehicle import (CaptureRecord, CommandDenied, GeoPoint, Phase, PositionScatter, Vehicle,
                                       VehicleError, VehicleState, VehicleTimeout, as_velocity, unix_time)
 
@@ -87,6 +87,8 @@ class Px4Vehicle(LocalFrame, Vehicle):
     #: The refusal of an arm that is worth another attempt (pymavlink: TEMPORARILY_REJECTED; MAVSDK reports
     #: PX4's TEMPORARILY_REJECTED as COMMAND_DENIED)
     arm_refusal: type[CommandDenied] = CommandDenied
+    #: Climb in OFFBOARD at the take-off point (True), or with PX4's AUTO.TAKEOFF (False): see :meth:`takeoff`
+    climb_in_offboard: bool = True
 
     def __init__(self, system_id: int, *, name: str | None = None, origin: GeoPoint | None = None,
                  home_offset: tuple[float, float] | None = None, clock: Clock | None = None) -> None:
@@ -241,6 +243,10 @@ class Px4Vehicle(LocalFrame, Vehicle):
         """Where OFFBOARD could not be started: hold in the autopilot's own mode, stop streaming; never raises."""
 
     @abc.abstractmethod
+    def _in_our_offboard(self) -> bool:
+        """In OFFBOARD under our own setpoints (nothing changed)."""
+
+    @abc.abstractmethod
     def _hold_in_offboard(self) -> bool:
         """In OFFBOARD under our stream: hold on the latest position setpoint, zero feed-forward (True)."""
 
@@ -300,14 +306,23 @@ class Px4Vehicle(LocalFrame, Vehicle):
 
     def takeoff(self, altitude: float, timeout: float) -> None:
         """Take off to ``altitude`` above the take-off point; done when the vehicle's own altitude above
-        that point (local z) is within ``TAKEOFF_TOLERANCE_M`` and PX4 says it is in the air, holding."""
+        that point (local z) is within ``TAKEOFF_TOLERANCE_M`` and PX4 says it is in the air.
+
+        With :attr:`climb_in_offboard` (the default) the climb is flown in OFFBOARD on a position setpoint at
+        the take-off point's xy, its altitude raised on :data:`~mission.backends.px4.landing.CLIMB`'s
+        schedule (PX4's AUTO.TAKEOFF holds only zero horizontal velocity: 0.5-0.7 m of sideways drift
+        measured, both on PX4 SITL and in the emulator); otherwise PX4's AUTO.TAKEOFF, then its hold.
+        """
         with self._lock:
             z0 = self._z_ground if self._z_ground is not None else (self._local[2] if self._local else 0.0)
             self._z_target = z0 - altitude
         here = self.state().position
         with self._lock:  # OFFBOARD after the take-off holds this xy (start_velocity_control)
             self._takeoff_xy = None if here is None else np.array(here, dtype=float)
-        self._command_takeoff(altitude, here, timeout)
+        if self.climb_in_offboard and here is not None:
+            self._climb_in_offboard(altitude, np.array(here, dtype=float), timeout)
+        else:
+            self._command_takeoff(altitude, here, timeout)
 
         def up() -> bool:
             s = self.state()
@@ -318,6 +333,15 @@ class Px4Vehicle(LocalFrame, Vehicle):
             s = self.state()
             raise VehicleTimeout(f"{self._name}: take-off to {altitude:g} m not done in {timeout:g} s "
                                  f"(altitude {s.altitude}, mode {s.mode})")
+
+    def _climb_in_offboard(self, altitude: float, xy: np.ndarray, timeout: float) -> None:
+        """Enter OFFBOARD on the ground (armed) at ``xy`` and raise the altitude setpoint to ``altitude``;
+        the xy setpoint stays, so the separation the take-off points have is the one the climb keeps."""
+        deadline = self.clock.now() + timeout
+        self._aim_altitude(CLIMB.start_m)
+        self._enter_offboard(xy, timeout)
+        fly_climb(self.clock, CLIMB, altitude, lambda alt: self._descend_to(alt, xy),
+                  lambda: self.state().altitude, max(0.0, deadline - self.clock.now()))
 
     # -- velocity control ---------------------------------------------------------------------------
 
@@ -347,11 +371,20 @@ class Px4Vehicle(LocalFrame, Vehicle):
         self.set_setpoint(self.state().position, np.zeros(2))
 
     def start_velocity_control(self, timeout: float) -> None:
+        if self._in_our_offboard():  # climbed in OFFBOARD: already holding the take-off point
+            with self._lock:
+                self._takeoff_xy = None
+            return
         # Enter OFFBOARD on a position setpoint, not on zero velocity (which drifts on PX4): the take-off point's
         # xy right after our take-off (PX4's take-off and AUTO.LOITER swing 0.4-0.8 m off it), else here
         with self._lock:
             xy, self._takeoff_xy = self._takeoff_xy, None
-        self._prime_offboard(entry_hold_xy(xy, self.state().position))
+        self._enter_offboard(entry_hold_xy(xy, self.state().position), timeout)
+
+    def _enter_offboard(self, xy: np.ndarray | None, timeout: float) -> None:
+        """Stream the position setpoint ``xy`` and switch to OFFBOARD, retrying a refusal until ``timeout``;
+        where it cannot be started, the autopilot's own hold (and VehicleError)."""
+        self._prime_offboard(xy)
         deadline = self.clock.now() + timeout
         attempt = 0
         while True:

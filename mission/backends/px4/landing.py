@@ -1,10 +1,12 @@
 """Take-off and landing on position setpoints, where PX4's own AUTO modes drift.
 
-Take-off: the vehicle enters OFFBOARD the moment it is up, on a position setpoint at its take-off point's xy
-(:func:`entry_hold_xy`), and holds there until the whole fleet is up.  Measured on PX4 SITL (SIH, loaded
-2-core machine): after AUTO.TAKEOFF, AUTO.LOITER drifted 0.5-0.65 m off its own target at about 0.3 m/s, and
-two neighbours whose homes are 2 m apart came within 0.80 m of each other; OFFBOARD on a position setpoint
-tracks within 0.1-0.3 m.
+Take-off: the vehicle is armed on the ground, enters OFFBOARD there on a position setpoint at its take-off
+point's xy, and climbs on it (:class:`Climb`), as MAVSDK's offboard examples take off; it holds there until
+the whole fleet is up.  Measured on PX4 SITL (SIH, loaded 2-core machine): AUTO.TAKEOFF holds only zero
+horizontal velocity, so a vehicle drifted up to 0.7 m sideways in the climb; after it, AUTO.LOITER drifted
+0.5-0.65 m off its own target at about 0.3 m/s, and two neighbours whose homes are 2 m apart came within
+0.80 m of each other; OFFBOARD on a position setpoint tracks within 0.1-0.3 m.  (:func:`entry_hold_xy` is
+for a vehicle that took off in AUTO.TAKEOFF all the same.)
 
 Landing: descend at the held xy to 0.25 m, AUTO.LAND touches down, disarm at once.
 
@@ -118,6 +120,59 @@ def fly_descent(clock: Clock, descent: Descent, start_alt: float, set_altitude: 
         clock.sleep(descent.period_s)
 
 
+@dataclass(frozen=True)
+class Climb:
+    """The altitude schedule of a take-off flown on position setpoints (OFFBOARD from the ground).
+
+    The altitude setpoint starts at ``start_m`` (above the ground, so the position controller asks for lift
+    at once) and rises at ``speed`` (PX4's MPC_TKO_SPEED default, 1.5 m/s) to the mission's altitude.
+
+    Attributes
+    ----------
+    speed : float
+        Climb rate of the altitude setpoint, m/s.
+    start_m : float
+        The first altitude setpoint, m above the take-off point.
+    slack_s : float
+        Time after the setpoint reached the altitude within which the vehicle must be up (else the take-off's
+        own wait judges it).
+    period_s : float
+        How often the setpoint is raised.
+    """
+
+    speed: float = 1.0
+    start_m: float = 0.5
+    slack_s: float = 1.0
+    period_s: float = 0.05
+
+    def altitude(self, target: float, elapsed: float) -> float:
+        """The altitude setpoint ``elapsed`` seconds into a climb to ``target``."""
+        return min(target, self.start_m + self.speed * max(elapsed, 0.0))
+
+    def duration(self, target: float) -> float:
+        """Seconds until the setpoint reaches ``target``."""
+        return max(target - self.start_m, 0.0) / self.speed
+
+
+def fly_climb(clock: Clock, climb: Climb, target: float, set_altitude: Callable[[float], None],
+              measured_altitude: Callable[[], float | None], timeout: float) -> bool:
+    """Raise the altitude setpoint on ``climb``'s schedule to ``target``: True once the setpoint is there
+    (the vehicle follows it; the take-off waits for the altitude itself), False if ``timeout`` ran out first.
+
+    Parameters are those of :func:`fly_descent`; ``target`` is the mission's altitude above the take-off point.
+    """
+    t0 = clock.now()
+    while True:
+        elapsed = clock.now() - t0
+        alt = climb.altitude(target, elapsed)
+        set_altitude(alt)
+        if alt >= target:
+            return True
+        if elapsed >= timeout:
+            return False
+        clock.sleep(climb.period_s)
+
+
 def entry_hold_xy(takeoff_xy: np.ndarray | None, here: np.ndarray | None, within: float = 1.5) -> np.ndarray | None:
     """Where a vehicle entering OFFBOARD should hold: its take-off point's xy right after our take-off (PX4's
     take-off and AUTO.LOITER carry it 0.4-0.8 m off it, and the take-off points are where the fleet is known
@@ -130,3 +185,5 @@ def entry_hold_xy(takeoff_xy: np.ndarray | None, here: np.ndarray | None, within
 
 #: The descent both PX4 backends fly.
 DESCENT = Descent()
+#: The climb both PX4 backends fly.
+CLIMB = Climb()

@@ -408,8 +408,11 @@ class MavlinkVehicle(Px4Vehicle):
             log.warning("%s: hold after failed OFFBOARD switch not confirmed", self._name)
         self._stop_stream()
 
+    def _in_our_offboard(self) -> bool:
+        return self.state().mode == "OFFBOARD" and self.streaming
+
     def _hold_in_offboard(self) -> bool:
-        if self.state().mode != "OFFBOARD" or not self.streaming:
+        if not self._in_our_offboard():
             return False
         with self._lock:
             pos, _ = self._setpoint

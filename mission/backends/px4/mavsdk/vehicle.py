@@ -414,8 +414,8 @@ class MavsdkVehicle(Px4Vehicle):
         except VehicleError:
             log.warning("%s: hold after failed OFFBOARD switch not confirmed", self._name)
 
-    def start_velocity_control(self, timeout: float) -> None:
-        super().start_velocity_control(timeout)
+    def _enter_offboard(self, xy: np.ndarray | None, timeout: float) -> None:
+        super()._enter_offboard(xy, timeout)
         self._offboard_active = True
         if not wait_until(self.clock, lambda: self.state().mode == "OFFBOARD", timeout):
             raise VehicleTimeout(f"{self._name}: OFFBOARD not seen in telemetry")
@@ -457,8 +457,11 @@ class MavsdkVehicle(Px4Vehicle):
             except Exception as exc:  # OffboardError: not in offboard yet / any more; the next one may pass
                 log.debug("%s: setpoint not taken: %r", self._name, exc)
 
+    def _in_our_offboard(self) -> bool:
+        return self._offboard_active and self.state().mode == "OFFBOARD"
+
     def _hold_in_offboard(self) -> bool:
-        if not (self._offboard_active and self.state().mode == "OFFBOARD"):
+        if not self._in_our_offboard():
             return False
         # MAVSDK goes on streaming the latest setpoint until the landing
         self.set_setpoint(self._held_xy(self.state().position), np.zeros(2))
