@@ -103,9 +103,13 @@ def sim_mission():
     The paper's 1.5 m square with r = 0.5 m and 0.15 m between vehicles is smaller than a simulated PX4
     vehicle's wander (about a metre in 20 s of hover in its own estimate, 0.3 m median tracking error):
     flown there, the fleet ends worse than the uniform grid and vehicles touch.  This is the same mission
-    scaled to an 8 m square (phi1's peak and width, r, scaled alike), with vehicles 1 m apart plus a 0.8 m
-    margin for the tracking error, at 1 m/s, gain 2 (it ends in about a minute of flight).  Its density is
-    the preset mapped onto the square, as ``--density phi1`` maps it, so naming it flies the same mission.
+    scaled to an 8 m square (phi1's peak and width, r, scaled alike), with vehicles 1 m apart plus a 1.4 m
+    margin, at 1 m/s, gain 2 (it ends in about a minute of flight).  Its density is the preset mapped onto
+    the square, as ``--density phi1`` maps it, so naming it flies the same mission.
+
+    The margin is twice the tracking error measured on it (a vehicle's measured position against its
+    setpoint: 0.32 m median, 0.7 m 95th percentile, the same at 0.5 and 1 m/s): with 0.8 m, two of three
+    start seeds came 0.79-0.91 m close, a breach; with 1.4 m four of four kept 1.34-1.59 m.
     """
     from covphoto import GaussianMixture
     from covphoto.density import PRESET_SIDE
@@ -116,7 +120,7 @@ def sim_mission():
         "region": {"vertices": [[0, 0], [SIM_SIDE_M, 0], [SIM_SIDE_M, SIM_SIDE_M], [0, SIM_SIDE_M]]},
         "density": GaussianMixture.preset("phi1", (0.0, 0.0, SIM_SIDE_M, SIM_SIDE_M)).to_dict(),
         "coverage": {"radius": 0.5 * k, "gain": 2.0},
-        "safety": {"min_separation": 1.0, "margin": 0.8, "max_speed": 1.0},
+        "safety": {"min_separation": 1.0, "margin": 1.4, "max_speed": 1.0},
     }, source="<default --sim>")
 
 
@@ -210,31 +214,62 @@ def stop_on_signals(stop: threading.Event):
         yield
 
 
+#: How far inside Q's edge the emulator's take-off points are put, first choice first (the deepest the fleet
+#: fits): a vehicle returned to a take-off point 0.05 m inside the edge and descending on it was measured
+#: 0.33 m outside Q, past the fence tolerance, on the PX4-like emulator.
+SIM_INSETS_M = (0.5, 0.25, 0.0)
+
+
 def sim_layout(cfg, n: int, seed: int = 0):
-    """Seeded random start positions inside Q, every pair at least d_min + margin + 5 cm apart."""
+    """Seeded random start positions inside Q, every pair at least d_min + margin + 5 cm apart, as far inside
+    Q's edge as :data:`SIM_INSETS_M` lets them fit."""
     import numpy as np
 
     from covphoto import Region
+    from mission.core.safety import fence_from_vertices
 
     region = Region(cfg.vertices)
-    rng = np.random.default_rng(seed)
+    A, c = fence_from_vertices(cfg.vertices)
     gap = cfg.min_separation + cfg.margin + 0.05
-    for _ in range(1000):
-        P = region.sample(n, rng)
+    for inset in SIM_INSETS_M:
+        rng = np.random.default_rng(seed)
+
+        def draw(k: int) -> np.ndarray:
+            out = np.empty((0, 2))
+            for _ in range(1000):
+                P = region.sample(4 * k + 8, rng)
+                out = np.vstack([out, P[(P @ A.T - c).max(axis=1) <= -inset]])
+                if len(out) >= k:
+                    return out[:k]
+            return out
+
+        P = _place(draw, n, gap)
+        if P is not None:
+            return P
+    raise InputError(f"--sim {n}: cannot place {n} vehicles {gap:.2f} m apart in the region")
+
+
+def _place(draw, n: int, gap: float):
+    """``n`` points of ``draw(k)`` (k points in the allowed area), every pair ``gap`` apart, or None."""
+    import numpy as np
+
+    for _ in range(300):
+        P = draw(n)
+        if len(P) < n:
+            return None  # the area left is (nearly) empty
         D = np.linalg.norm(P[:, None] - P[None], axis=-1) + np.eye(n) * 1e9
         if D.min() >= gap:
             return P
     # many vehicles for the area (16 on a 12 m square, 1.85 m apart): a whole draw almost never fits, so place
-    # them one at a time, each drawn until it is clear of those placed (the draws above kept as they were)
-    for _ in range(200):
+    # them one at a time, each drawn until it is clear of those placed
+    for _ in range(50):
         placed: list[np.ndarray] = []
-        for _ in range(200 * n):
-            q = region.sample(1, rng)[0]
+        for q in draw(100 * n):
             if all(np.linalg.norm(q - p) >= gap for p in placed):
                 placed.append(q)
                 if len(placed) == n:
                     return np.array(placed)
-    raise InputError(f"--sim {n}: cannot place {n} vehicles {gap:.2f} m apart in the region")
+    return None
 
 
 def run(args: argparse.Namespace, simulator: Callable[..., Any] | None = None) -> int:

@@ -12,10 +12,31 @@ distance, when and in which phase).  A mission with a breach does not end ``conv
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial import ConvexHull
+
+from mission.core.safety import fence_from_vertices
+
+
+def flight_fence(vertices: np.ndarray, homes: Iterable[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The area a mission flies in, as ``A x <= c``: the convex hull of Q and the take-off points.
+
+    The vehicles fly from their take-off points into Q and back, so a take-off point outside Q (a launch
+    beside the survey area) is not a breach of the fence; with every take-off point inside Q it is Q itself.
+
+    Parameters
+    ----------
+    vertices : numpy.ndarray
+        (m, 2) vertices of Q (convex).
+    homes : iterable of numpy.ndarray
+        The take-off points' region xy.
+    """
+    pts = np.vstack([np.asarray(vertices, float)] + [np.asarray(h, float).reshape(1, 2) for h in homes])
+    hull = ConvexHull(pts)
+    return fence_from_vertices(pts[hull.vertices])
 
 
 @dataclass

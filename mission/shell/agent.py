@@ -41,8 +41,7 @@ from covphoto.errors import InputError
 from mission.core.agreement import Agreement, AgreementTuning
 from mission.core.controller import AgentController
 from mission.core.outcome import EXIT_FAILED, Outcome, exit_status, judged
-from mission.core.safety import fence_from_vertices
-from mission.core.separation import SeparationRecord
+from mission.core.separation import SeparationRecord, flight_fence
 from mission.core.supervisor import AIRBORNE_M, Commands, Supervisor, Tuning
 from mission.shell.loop import (ControlLoop, Crew, EventLog, FlightStage, LoopResult, SeparationWatch, hold_the_rest,
                                 land_airborne, learning_for, position_accuracies, safety_limits, separation_refusal,
@@ -281,7 +280,9 @@ def _fly_and_land(cfg: Any, sup: Supervisor, runner: Runner, cameras: CameraPlan
                   learning: Any, *, clock: Any, stop: threading.Event, t0: float) -> AgentResult:
     """The flight, watched for breaches between our vehicle and every neighbour from take-off to touchdown."""
     name = runner.name
-    separation = SeparationRecord(cfg.min_separation, fence_from_vertices(cfg.vertices), cfg.fence_tolerance)
+    here = runner.vehicle.state().position  # our take-off point: the fence is Q and where we fly from
+    homes = [] if here is None else [np.asarray(here, float)]
+    separation = SeparationRecord(cfg.min_separation, flight_fence(cfg.vertices, homes), cfg.fence_tolerance)
     stage = FlightStage()
     watch = SeparationWatch(separation, record.sample, clock, t0, stage,
                             EventLog(record.rec, t0, prefix=name, vehicle=name), among={name}).start()

@@ -37,7 +37,7 @@ from mission.core.clock import Clock, MonotonicClock
 from mission.core.controller import FleetController
 from mission.core.outcome import Outcome, judged
 from mission.core.safety import fence_from_vertices
-from mission.core.separation import SeparationRecord
+from mission.core.separation import SeparationRecord, flight_fence
 from mission.core.supervisor import AIRBORNE_M, Controller, Supervisor, Tuning, as_controller
 from mission.shell.loop import (Background, ControlLoop, Crew, EventLog, FlightStage, LoopResult, SeparationWatch,
                                 hold_the_rest, land_airborne, learning_for, parallel, position_accuracies,
@@ -249,6 +249,7 @@ class Fleet:
             homes = {r.name: r.vehicle.state().position for r in ok if r.vehicle.state().position is not None}
             refusal = separation_refusal(self.config, homes, position_accuracies(ok, self.clock))
             if refusal is None:
+                self.record.fence = flight_fence(self.config.vertices, homes.values())
                 return None
             log.error("mission: refused before arming: %s", refusal)
             return Outcome.REFUSED, refusal

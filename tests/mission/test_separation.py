@@ -75,3 +75,18 @@ def test_a_breach_is_recorded_exactly_when_some_sample_has_a_pair_closer_than_d_
     assert rec.breached == (closest < d_min)
     # each breach is the worst of its episode: never closer than the record's own smallest distance
     assert all(b.distance >= rec.min_separation - 1e-12 for b in rec.all_breaches())
+
+
+def test_the_fence_is_q_and_the_take_off_points():
+    """A launch beside Q is no breach of the fence; with every take-off point inside Q the fence is Q."""
+    from mission.core.separation import flight_fence
+
+    A, c = flight_fence(SQUARE, [np.array([3.0, -2.0])])  # a take-off point 2 m south of Q
+    inside = lambda p: float(np.max(A @ np.asarray(p, float) - c))  # noqa: E731
+    assert inside([3.0, -2.0]) == pytest.approx(0.0, abs=1e-9)  # on the fence's corner
+    assert inside([3.0, -1.0]) < 0 and inside([0.0, -1.0]) > 0  # the way in, not the ground beside it
+    A2, c2 = flight_fence(SQUARE, [np.array([1.0, 1.0]), np.array([5.0, 5.0])])
+    rec = SeparationRecord(d_min=1.0, fence=(A2, c2), fence_tolerance=0.3)
+    rec.sample(0.0, "control", {"sys1": np.array([6.2, 3.0]), "sys2": np.array([-0.5, 3.0])}, {"sys1", "sys2"})
+    assert rec.max_outside == pytest.approx(0.5)
+    assert [(b.kind, b.vehicles) for b in rec.all_breaches()] == [("fence", ("sys2",))]
