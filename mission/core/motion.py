@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 
@@ -58,6 +59,49 @@ class Smoothed:
             self.t = t
 
 
+#: A vehicle's tracking error is sampled while its setpoint's push offset is smaller than this (m).
+PUSH_QUIET_M = 0.1
+
+
+class Tracking:
+    """Each vehicle's recent tracking error, |measured position - the setpoint it was last sent| (pure).
+
+    Parameters
+    ----------
+    window_s : float
+        How far back the samples are kept.
+    quantile : float
+        The quantile :meth:`error` reports.
+    min_samples : int
+        Fewer samples than this: the error is not known yet (0).
+    """
+
+    def __init__(self, window_s: float, quantile: float, min_samples: int = 20) -> None:
+        self.window_s, self.quantile, self.min_samples = window_s, quantile, min_samples
+        self.samples: dict[str, deque[tuple[float, float]]] = {}
+        self.sent: dict[str, np.ndarray] = {}
+        self._cache: dict[str, float] = {}
+
+    def observe(self, now: float, name: str, position: np.ndarray) -> None:
+        """One measured position of ``name``: its distance from the setpoint sent last is a sample."""
+        sp = self.sent.get(name)
+        if sp is None:
+            return
+        q = self.samples.setdefault(name, deque())
+        q.append((now, float(np.linalg.norm(np.asarray(position, float) - sp))))
+        while q and q[0][0] < now - self.window_s:
+            q.popleft()
+        self._cache.pop(name, None)
+
+    def error(self, name: str) -> float:
+        """The tracking error's quantile for ``name`` over the window (0 while too few samples)."""
+        if name not in self._cache:
+            q = self.samples.get(name)
+            self._cache[name] = (float(np.quantile([e for _, e in q], self.quantile))
+                                 if q is not None and len(q) >= self.min_samples else 0.0)
+        return self._cache[name]
+
+
 class Motion:
     """The references of the vehicles under control, the push's offsets of their setpoints, and every
     vehicle's smoothed measured motion (ours and the neighbours heard).
@@ -77,13 +121,38 @@ class Motion:
         self.smoothed: dict[str, Smoothed] = {}
         #: the references of recent steps, for :meth:`refs_still`
         self.history: deque[tuple[float, dict[str, np.ndarray]]] = deque()
+        self.tracking = Tracking(tuning.tracking_window_s, tuning.tracking_quantile)
 
     def observe(self, now: float, observations: Sequence[Observation]) -> None:
-        """Smooth every measured position and velocity of this step."""
+        """Smooth every measured position and velocity of this step; sample our vehicles' tracking errors."""
         for o in observations:
             if o.position is not None:
                 m = self.smoothed.setdefault(o.name, Smoothed())
                 m.update(now, np.asarray(o.position, float), o.velocity, self.tuning.smooth_s)
+                # sampled off the push only: a pushed setpoint's offset is the correction, not the error
+                if float(np.linalg.norm(self.offsets.get(o.name, np.zeros(2)))) < PUSH_QUIET_M:
+                    self.tracking.observe(now, o.name, np.asarray(o.position, float))
+
+    def limits_for(self, name: str) -> SafetyLimits:
+        """The filter's limits for ``name`` from its measured tracking error ``e`` (:class:`Tracking`): its
+        separation at least ``d_min + 2 e``, never below the configured one, and Q shrunk by what ``e`` exceeds
+        the fence tolerance by, so its measured position stays within it.
+
+        Each vehicle's half of a pair's barrier holds its own distance, so a pair is kept at the larger of
+        the two, at least ``d_min + e_i + e_j``; an agent, which hears its neighbours' positions but not their
+        errors, computes exactly what the fleet does for its vehicle."""
+        d_min = self.tuning.d_min
+        if d_min is None:
+            return self.limits
+        e = self.tracking.error(name)
+        sep = max(self.limits.min_separation, d_min + 2.0 * e)
+        fence = self.limits.fence
+        inset = e - self.tuning.fence_tolerance
+        if fence is not None and inset > 0:
+            fence = (fence[0], fence[1] - inset)
+        if sep == self.limits.min_separation and fence is self.limits.fence:
+            return self.limits
+        return replace(self.limits, min_separation=sep, fence=fence)
 
     def speed(self, name: str) -> float:
         """The smoothed measured speed of ``name`` (observed at least once)."""
@@ -112,9 +181,11 @@ class Motion:
         pred = {n: self.predicted(obs[n]) for n in dict.fromkeys(moving + everyone)}
         U = np.zeros((len(moving), 2))
         setpoints: dict[str, Setpoint] = {}
-        push = self._push(moving, everyone, obs, pred) if tu.measured_safety else np.zeros((len(moving), 2))
+        lims = {n: self.limits_for(n) for n in moving}
+        push = self._push(moving, everyone, obs, pred, lims) if tu.measured_safety else np.zeros((len(moving), 2))
         decay = math.exp(-dt / tu.push_return_s)
         for i, n in enumerate(moving):
+            lim = lims[n]
             others = []
             for m in everyone:
                 if m == n:
@@ -126,7 +197,7 @@ class Motion:
                     others.append(pred[m])
             points = [self.refs[n], pred[n]] if tu.measured_safety else [self.refs[n]]
             others_arr = np.array(others).reshape(-1, 2)
-            U[i] = filter_points(points, U_nom[i], others_arr, self.limits)
+            U[i] = filter_points(points, U_nom[i], others_arr, lim)
             p = np.asarray(obs[n].position, float)
             r = leashed(self.refs[n] + dt * U[i], p, tu.leash_m)
             self.refs[n] = r
@@ -137,13 +208,14 @@ class Motion:
                 # ... and keeps clear of everyone else: unfiltered, a setpoint pushed away from one vehicle's
                 # wander was pushed into a third one's (nine vehicles packed on phi's peaks by a learned phi:
                 # 0.91 m apart against the filter's 1.8 m)
-                off = off + dt * filter_points([r + off], push[i], others_arr, self.limits)
+                off = off + dt * filter_points([r + off], push[i], others_arr, lim)
             self.offsets[n] = off = leashed(r + off, p, tu.leash_m) - r
             setpoints[n] = Setpoint(r + off, U[i].copy())
+            self.tracking.sent[n] = r + off
         return U, setpoints
 
     def _push(self, active: list[str], everyone: list[str], obs: dict[str, Observation],
-              pred: dict[str, np.ndarray]) -> np.ndarray:
+              pred: dict[str, np.ndarray], lims: dict[str, SafetyLimits]) -> np.ndarray:
         """Measured-separation feedback: move a setpoint away from anyone measured closer than the limit.
 
         The filter keeps the references (and the lag-predicted positions) apart, but a PX4 vehicle wanders
@@ -156,9 +228,9 @@ class Motion:
         Measured on the PX4-like emulator (4 vehicles, 6 m square, d 1.8 m, 2 seeds): the smallest distance
         in flight went from 0.76 / 0.87 m without it to 1.05 / 1.16 m with a gain of 1.5.
         """
-        d_lim = self.limits.min_separation - self.tuning.push_slack
         out = np.zeros((len(active), 2))
         for i, n in enumerate(active):
+            d_lim = lims[n].min_separation - self.tuning.push_slack
             here = (np.asarray(obs[n].position, float), pred[n])
             for m in everyone:
                 if m == n:

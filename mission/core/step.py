@@ -240,6 +240,15 @@ class Tuning:
     push_return_s : float
         Time constant with which a push's offset of the setpoint from the reference decays once the
         intrusion is over (the references themselves are never pushed).
+    tracking_quantile, tracking_window_s : float
+        The filter's margin follows each vehicle's measured tracking error (its measured position against the
+        setpoint it was sent): this quantile of it over this window (:class:`mission.core.motion.Tracking`).
+    d_min : float, optional
+        The separation a pair must keep, without the filter's margin: with it, a pair's filter distance is
+        at least ``d_min`` plus both vehicles' tracking-error quantiles (None: the configured margin only).
+    fence_tolerance : float
+        How far outside Q a vehicle may be measured: the filter keeps a vehicle's setpoints inside Q by what
+        its tracking error exceeds this by.
     return_home : bool
         After the control phase (any outcome), fly every held vehicle that has a ``home`` back over it,
         under the separation filter, before the shell lands it (:meth:`mission.core.supervisor.Supervisor.step`, phase RETURNING).
@@ -273,6 +282,10 @@ class Tuning:
     push_gain: float = 1.5
     push_slack: float = 0.4
     push_return_s: float = 2.0
+    tracking_quantile: float = 0.95
+    tracking_window_s: float = 20.0
+    d_min: float | None = None
+    fence_tolerance: float = 0.3
     return_home: bool = True
     home_tolerance_m: float = 0.3
     home_settle_s: float = 2.0
@@ -284,7 +297,8 @@ class Tuning:
         # the chatter floor grows with the separation the filter keeps (measured: 5 cm ended the Quick start's
         # refinement properly on 0.2 m, 10 cm was needed to end nine vehicles 1.8 m apart in time)
         base = dict(rate_hz=cfg.rate_hz, speed_threshold=cfg.speed_threshold, hold_s=cfg.hold_s,
-                    timeout_s=cfg.converge_timeout_s, rtl_below=cfg.rtl_below,
+                    timeout_s=cfg.converge_timeout_s, rtl_below=cfg.rtl_below, d_min=cfg.min_separation,
+                    fence_tolerance=cfg.fence_tolerance,
                     still_ref_m=max(0.05, 0.05 * (cfg.min_separation + cfg.margin)))
         return cls(**{**base, **kw})
 
