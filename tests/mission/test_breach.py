@@ -19,6 +19,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from flying import fast_mission  # noqa: E402
 from virtual_fleet import fly_virtual, fly_virtual_agents  # noqa: E402
 
+import mission.core.motion  # noqa: E402
 import mission.shell.agent  # noqa: E402
 import mission.shell.fleet  # noqa: E402
 from mission.core.outcome import EXIT_BREACH, Outcome, exit_status  # noqa: E402
@@ -28,9 +29,11 @@ TARGETS = np.array([[2.75, 3.0], [3.25, 3.0]])  # 0.5 m apart: under the mission
 
 
 def too_little_separation(module, monkeypatch) -> None:
-    """The shell's supervisor keeps 0.3 m (its filter's limits), the mission asks for 1.0 m."""
+    """The shell's supervisor keeps 0.3 m (its filter's limits, with no margin from measurement), the mission
+    asks for 1.0 m."""
     real = module.safety_limits
     monkeypatch.setattr(module, "safety_limits", lambda cfg: dataclasses.replace(real(cfg), min_separation=0.3))
+    monkeypatch.setattr(mission.core.motion.Motion, "limits_for", lambda self, name: self.limits)
 
 
 def toward(target: np.ndarray, P: np.ndarray) -> np.ndarray:

@@ -25,9 +25,10 @@ from mission.config import build_coverage  # noqa: E402
 from mission.fly import build_config, configure, sim_layout  # noqa: E402
 from mission.core.outcome import EXIT_TIMEOUT, Outcome, exit_status  # noqa: E402
 
-#: Virtual seconds after the start by which the PX4-like fleet flies under velocity control (pre-arm
-#: checks, climb, hold until all are up, stream, OFFBOARD take about 20 s of its time).
-FLYING_S = 22.0
+#: Virtual seconds after the start by which the PX4-like fleet flies under velocity control: the pre-arm
+#: checks, the stream, OFFBOARD on the ground and the climb to 1 m take about 8 s of its time (OFFBOARD at
+#: 5.2 s, measured), and the control phase of the fast mission lasts 15 s or so.
+FLYING_S = 10.0
 
 
 def assert_all_down(result, expect_dropped=()) -> None:
@@ -64,8 +65,8 @@ def test_killed_vehicle_is_dropped_and_the_rest_converge_and_capture(monkeypatch
     assert sorted(result.active) == ["sys1", "sys2", "sys4", "sys5"]
     assert_all_down(result, expect_dropped={"sys3"})
     assert len(result.captures) == 4 and "sys3" not in {c.vehicle for c in result.captures}
-    # (separation in flight is asserted for three vehicles in test_whole_mission_converges_captures_and_lands;
-    # five PX4-like vehicles on the 6 m square came 0.82 m close once, under the 1 m d_min: a known gap)
+    # kept from take-off to touchdown by the separation watch's record (a breach would be the outcome)
+    assert result.min_separation >= cfg.min_separation and not result.breaches, result.breaches
     # the four re-covered Q: far better than where they started
     assert result.costs["H_h"] < 0.7 * build_coverage(cfg).evaluate(np.delete(layout, 2, axis=0)).H_h
 
