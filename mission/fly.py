@@ -109,7 +109,7 @@ def sim_mission():
 
     The margin is twice the tracking error measured on it (a vehicle's measured position against its
     setpoint: 0.32 m median, 0.7 m 95th percentile, the same at 0.5 and 1 m/s): with 0.8 m, two of three
-    start seeds came 0.79-0.91 m close, a breach; with 1.4 m four of four kept 1.34-1.59 m.
+    start seeds came 0.79-0.91 m close, a breach; with 1.4 m four of four kept 1.32-1.60 m, 4-16 % above the uniform grid's H_h.
     """
     from covphoto import GaussianMixture
     from covphoto.density import PRESET_SIDE
@@ -215,61 +215,88 @@ def stop_on_signals(stop: threading.Event):
 
 
 #: How far inside Q's edge the emulator's take-off points are put, first choice first (the deepest the fleet
-#: fits): a vehicle returned to a take-off point 0.05 m inside the edge and descending on it was measured
-#: 0.33 m outside Q, past the fence tolerance, on the PX4-like emulator.
-SIM_INSETS_M = (0.5, 0.25, 0.0)
+#: fits): a PX4-grade vehicle is measured up to about 1 m off its setpoint (the 99th percentile of its tracking
+#: error on the emulator), and one descending on a take-off point 0.5 m inside the edge was measured 0.53 m
+#: outside Q, past the fence tolerance.
+SIM_INSETS_M = (1.0, 0.5, 0.25, 0.0)
+#: What the emulator's take-off points are spaced by beyond d_min + margin, m, first choice first: the shell
+#: judges them by their measured positions (refused closer than d_min + margin), and two PX4-grade estimates
+#: at rest were measured 0.7 m closer than the truth along the line between them (2.4 m apart, measured 1.69
+#: m).  Where the fleet does not fit that far apart, less; the measured homes may then be refused, as they say.
+SIM_ALLOWANCES_M = (1.0, 0.6, 0.3, 0.05)
 
 
 def sim_layout(cfg, n: int, seed: int = 0):
-    """Seeded random start positions inside Q, every pair at least d_min + margin + 5 cm apart, as far inside
-    Q's edge as :data:`SIM_INSETS_M` lets them fit."""
+    """Seeded start positions inside Q for the emulator's vehicles: every pair at least d_min + margin + an
+    allowance (:data:`SIM_ALLOWANCES_M`) apart and as far inside Q's edge (:data:`SIM_INSETS_M`) as they fit,
+    the allowance first; drawn at random, else on a lattice."""
     import numpy as np
 
     from covphoto import Region
-    from mission.core.safety import fence_from_vertices
 
     region = Region(cfg.vertices)
-    A, c = fence_from_vertices(cfg.vertices)
-    gap = cfg.min_separation + cfg.margin + 0.05
-    for inset in SIM_INSETS_M:
-        rng = np.random.default_rng(seed)
-
-        def draw(k: int) -> np.ndarray:
-            out = np.empty((0, 2))
-            for _ in range(1000):
-                P = region.sample(4 * k + 8, rng)
-                out = np.vstack([out, P[(P @ A.T - c).max(axis=1) <= -inset]])
-                if len(out) >= k:
-                    return out[:k]
-            return out
-
-        P = _place(draw, n, gap)
-        if P is not None:
-            return P
+    for allowance in SIM_ALLOWANCES_M:
+        gap = cfg.min_separation + cfg.margin + allowance
+        for inset in SIM_INSETS_M:
+            inner = region if inset <= 0 else _inset(region, inset)
+            if inner is None:
+                continue
+            P = _place(inner, n, gap, np.random.default_rng(seed))
+            if P is not None:
+                return P
+    gap = cfg.min_separation + cfg.margin + SIM_ALLOWANCES_M[-1]
     raise InputError(f"--sim {n}: cannot place {n} vehicles {gap:.2f} m apart in the region")
 
 
-def _place(draw, n: int, gap: float):
-    """``n`` points of ``draw(k)`` (k points in the allowed area), every pair ``gap`` apart, or None."""
+def _place(region, n: int, gap: float, rng):
+    """``n`` points of ``region`` every pair ``gap`` apart: a whole random draw, else one at a time, else the
+    nodes of a lattice; None if none fits."""
     import numpy as np
 
-    for _ in range(300):
-        P = draw(n)
-        if len(P) < n:
-            return None  # the area left is (nearly) empty
+    for _ in range(100):
+        P = region.sample(n, rng)
         D = np.linalg.norm(P[:, None] - P[None], axis=-1) + np.eye(n) * 1e9
         if D.min() >= gap:
             return P
-    # many vehicles for the area (16 on a 12 m square, 1.85 m apart): a whole draw almost never fits, so place
-    # them one at a time, each drawn until it is clear of those placed
-    for _ in range(50):
+    # many vehicles for the area (16 on a 12 m square): a whole draw almost never fits, so place them one at a
+    # time, each drawn until it is clear of those placed
+    for _ in range(5):
         placed: list[np.ndarray] = []
-        for q in draw(100 * n):
+        for q in region.sample(100 * n, rng):
             if all(np.linalg.norm(q - p) >= gap for p in placed):
                 placed.append(q)
                 if len(placed) == n:
                     return np.array(placed)
-    return None
+    P = _lattice(region, gap)
+    return P[np.sort(rng.choice(len(P), n, replace=False))] if len(P) >= n else None
+
+
+def _lattice(region, gap: float):
+    """The nodes in ``region`` of a hexagonal or a square lattice of spacing ``gap`` centred on its box,
+    whichever has more."""
+    import numpy as np
+
+    xmin, ymin, xmax, ymax = region.bounds
+    best = np.empty((0, 2))
+    for dy, shift in ((gap * np.sqrt(3.0) / 2.0, gap / 2.0), (gap, 0.0)):
+        rows = np.arange(0.0, ymax - ymin + 1e-9, dy)
+        cols = np.arange(0.0, xmax - xmin + 1e-9, gap)
+        rows, cols = rows + (ymax - ymin - rows[-1]) / 2.0, cols + (xmax - xmin - cols[-1]) / 2.0
+        P = np.array([(xmin + x + (shift if k % 2 else 0.0), ymin + y) for k, y in enumerate(rows) for x in cols])
+        P = P[region.contains(P)]
+        if len(P) > len(best):
+            best = P
+    return best
+
+
+def _inset(region, inset: float):
+    """``region`` shrunk by ``inset`` on every side (a convex polygon stays one), or None if nothing is left."""
+    from covphoto import Region
+
+    inner = region.polygon.buffer(-inset, join_style="mitre")
+    if inner.is_empty or inner.area <= 0:
+        return None
+    return Region(list(inner.exterior.coords)[:-1])
 
 
 def run(args: argparse.Namespace, simulator: Callable[..., Any] | None = None) -> int:

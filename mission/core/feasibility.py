@@ -55,10 +55,15 @@ def packing_refusal(n: int, vertices: np.ndarray, min_separation: float, margin:
             f"{margin:.2f}) inside the region: at most {most} fit; give {REMEDIES}")
 
 
-def homes_refusal(homes: Mapping[str, np.ndarray], min_separation: float) -> str | None:
-    """Why take-off points this close cannot be flown from, or None (the closest pair is named)."""
+def homes_refusal(homes: Mapping[str, np.ndarray], min_separation: float, margin: float = 0.0) -> str | None:
+    """Why take-off points this close cannot be flown from, or None (the closest pair is named).
+
+    They must be ``min_separation + margin`` apart: from the climb until the control phase starts nothing but
+    each autopilot's position hold keeps them apart, and the margin is what its wander is given (PX4-grade:
+    0.3-0.7 m off its setpoint, measured on the emulator), as the filter's margin is in flight.
+    """
     names = list(homes)
-    d = min_separation
+    d = min_separation + margin
     worst: tuple[float, str, str] | None = None
     for i in range(len(names)):
         for j in range(i + 1, len(names)):
@@ -68,8 +73,9 @@ def homes_refusal(homes: Mapping[str, np.ndarray], min_separation: float) -> str
     if worst is None:
         return None
     gap, a, b = worst
-    return (f"{a} and {b} take off {gap:.2f} m apart, closer than min_separation {d:.2f} m: place them further "
-            f"apart (at least min_separation + margin), or give a smaller separation")
+    return (f"{a} and {b} take off {gap:.2f} m apart, closer than min_separation + margin {d:.2f} m "
+            f"({min_separation:.2f} + {margin:.2f}): in the climb and the hold only their position holds keep "
+            f"them apart; place them further apart, or give a smaller separation or margin")
 
 
 def accuracy_refusal(accuracies: Mapping[str, float], min_separation: float, margin: float,

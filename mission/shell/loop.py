@@ -361,7 +361,8 @@ def separation_refusal(cfg: Any, homes: dict[str, np.ndarray], accuracies: dict[
     else:
         log.info("mission: no position accuracy reported: the margin is not checked against it")
     # the accuracy first: where it is short, the take-off points' measured distances mean little either
-    return accuracy_refusal(accuracies, cfg.min_separation, cfg.margin) or homes_refusal(homes, cfg.min_separation)
+    return accuracy_refusal(accuracies, cfg.min_separation, cfg.margin) or homes_refusal(homes, cfg.min_separation,
+                                                                                        cfg.margin)
 
 # -- the separation guarantee, watched from the first take-off to the last touchdown -------------
 

@@ -57,7 +57,10 @@ def test_take_off_points_inside_the_separation_are_refused_naming_the_pair():
     homes = {"sys1": np.array([0.0, 0.0]), "sys2": np.array([3.0, 0.0]), "sys3": np.array([3.0, 0.8])}
     line = homes_refusal(homes, 1.0)
     assert line is not None and line.startswith("sys2 and sys3 take off 0.80 m apart, closer than min_separation")
-    assert homes_refusal({k: v * 1.5 for k, v in homes.items()}, 1.0) is None  # 1.2 m: the filter parts them
+    assert homes_refusal({k: v * 1.5 for k, v in homes.items()}, 1.0) is None  # 1.2 m: apart enough without margin
+    # with a margin for the position holds' wander before the filter flies them, 1.2 m is too close
+    line = homes_refusal({k: v * 1.5 for k, v in homes.items()}, 1.0, 0.8)
+    assert line is not None and "1.20 m apart, closer than min_separation + margin 1.80 m (1.00 + 0.80)" in line
 
 
 def test_a_margin_below_two_sd_of_the_pairs_error_is_refused():

@@ -26,14 +26,15 @@ PAPER_LAYOUT = np.array([[0.4, 0.4], [0.9, 0.4], [0.65, 0.9]])
 
 def nobody_took_off(result, fleet) -> bool:
     return (all(not any(e.startswith("arming") for e in v["events"]) for v in result.vehicles.values())
-            and all("AUTO.TAKEOFF" not in [m for _, m in v.mode_log] for v in fleet.vehicles))
+            and all(not {"AUTO.TAKEOFF", "OFFBOARD"} & {m for _, m in v.mode_log} for v in fleet.vehicles))
 
 
 def test_take_off_points_closer_than_the_separation_are_refused_before_anyone_arms():
     # 0.4 m apart against 1.0 m: the emulator's PX4-like estimate (0.2 m sd per axis) cannot make it look far
     result, fleet, _ = fly_virtual(fast_mission(), np.array([[2.0, 3.0], [2.4, 3.0]]))
     assert result.outcome is Outcome.REFUSED and exit_status(result.outcome, landed=True) == EXIT_INPUT
-    assert re.match(r"sys1 and sys2 take off 0\.\d\d m apart, closer than min_separation 1\.00 m", result.reason), \
+    assert re.match(r"sys1 and sys2 take off 0\.\d\d m apart, closer than min_separation \+ margin 1\.80 m",
+                    result.reason), \
         result.reason
     assert nobody_took_off(result, fleet) and result.captures == []
 
