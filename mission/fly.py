@@ -103,13 +103,12 @@ def sim_mission():
     The paper's 1.5 m square with r = 0.5 m and 0.15 m between vehicles is smaller than a simulated PX4
     vehicle's wander (about a metre in 20 s of hover in its own estimate, 0.3 m median tracking error):
     flown there, the fleet ends worse than the uniform grid and vehicles touch.  This is the same mission
-    scaled to an 8 m square (phi1's peak and width, r, scaled alike), with vehicles 1 m apart plus a 1.4 m
+    scaled to an 8 m square (phi1's peak and width, r, scaled alike), with vehicles 1 m apart plus a 0.8 m
     margin, at 1 m/s, gain 2 (it ends in about a minute of flight).  Its density is the preset mapped onto
-    the square, as ``--density phi1`` maps it, so naming it flies the same mission.
-
-    The margin is twice the tracking error measured on it (a vehicle's measured position against its
-    setpoint: 0.32 m median, 0.7 m 95th percentile, the same at 0.5 and 1 m/s): with 0.8 m, two of three
-    start seeds came 0.79-0.91 m close, a breach; with 1.4 m four of four kept 1.32-1.60 m, 4-16 % above the uniform grid's H_h.
+    the square, as ``--density phi1`` maps it, so naming it flies the same mission.  In flight the filter
+    widens the margin to each vehicle's measured tracking error (:class:`mission.core.motion.Tracking`).
+    Measured with ``python bench/bench_separation.py --margin 0.8 --margin 1.4`` (docs/separation.md): 0.8 m
+    kept 1.15 m and came to rest at 0.93 of the grid's H_h; 1.4 m kept 1.67 m at 1.03 of it.
     """
     from covphoto import GaussianMixture
     from covphoto.density import PRESET_SIDE
@@ -120,7 +119,7 @@ def sim_mission():
         "region": {"vertices": [[0, 0], [SIM_SIDE_M, 0], [SIM_SIDE_M, SIM_SIDE_M], [0, SIM_SIDE_M]]},
         "density": GaussianMixture.preset("phi1", (0.0, 0.0, SIM_SIDE_M, SIM_SIDE_M)).to_dict(),
         "coverage": {"radius": 0.5 * k, "gain": 2.0},
-        "safety": {"min_separation": 1.0, "margin": 1.4, "max_speed": 1.0},
+        "safety": {"min_separation": 1.0, "margin": 0.8, "max_speed": 1.0},
     }, source="<default --sim>")
 
 

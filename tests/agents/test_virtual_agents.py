@@ -37,7 +37,8 @@ def test_six_agents_on_virtual_time_reach_the_centralised_h_h(monkeypatch, tmp_p
     # the file the agent processes are given, so this is their configuration, not the test helpers'
     cfg = build_config(ap.parse_args([mission_file(tmp_path / "m.toml", TIMEOUT_S)]))
     # the agents and the fleet do not fly the same path, so they can settle in different local optima: over the
-    # start seeds 0-4 of sim_layout the agents' H_h was 0.969-1.026 of the fleet's, and 1.046 on seed 1
+    # start seeds 0-4 of sim_layout the agents' H_h was 1.010, 1.061, 0.956, 1.051 and 1.123 of the fleet's
+    # (docs/agents.md); this layout holds the 3 % the agreement reached before the layouts were spaced
     layout = sim_layout(cfg, 6, seed=0)
     # the ideal emulator: the estimate is the truth, so H_h says what the control reaches, not where a
     # PX4-sized estimate wander left the vehicles
