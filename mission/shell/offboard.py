@@ -225,17 +225,29 @@ class Runner:
         return True
 
     def land(self) -> bool:
-        """Land and wait for disarm; on failure return to launch."""
-        self._to(Step.LANDING, "landing")
-        try:
-            self.vehicle.land(self.timeouts.land)
-            self._to(Step.LANDING, "landed, waiting for disarm")
-            self.vehicle.wait_disarmed(self.timeouts.disarm)
-        except VehicleError as exc:
-            log.warning("%s: landing not confirmed (%s): returning to launch", self.name, exc)
-            return self.return_home()
-        self._to(Step.DONE, "on the ground, disarmed")
-        return True
+        """Land and wait for disarm; a landing not confirmed is commanded once more where the vehicle is, then
+        reported (step FAILED, not landed).
+
+        Never a return to launch from there: PX4's RTL first climbs to its return altitude (one vehicle whose
+        touchdown went unconfirmed on PX4 SITL was sent RTL and said "RTL: start return at 546 m"), through
+        whatever flies above it, and then comes down over its home among the others landing there.
+        """
+        last: VehicleError | None = None
+        for attempt in (1, 2):
+            self._to(Step.LANDING, "landing" if attempt == 1 else "landing not confirmed: landing again, here")
+            try:
+                self.vehicle.land(self.timeouts.land)
+                self._to(Step.LANDING, "landed, waiting for disarm")
+                self.vehicle.wait_disarmed(self.timeouts.disarm)
+            except VehicleError as exc:
+                log.warning("%s: landing not confirmed (%s)%s", self.name, exc,
+                            ": landing again where it is" if attempt == 1 else "")
+                last = exc
+                continue
+            self._to(Step.DONE, "on the ground, disarmed")
+            return True
+        self._fail(f"landing not confirmed after two attempts: {last}")
+        return False
 
     def return_home(self) -> bool:
         """Return to launch (low battery, or a landing that failed), then wait for disarm."""
