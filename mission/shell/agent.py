@@ -38,6 +38,7 @@ import numpy as np
 
 from covphoto import recording
 from covphoto.errors import InputError
+from covphoto.geodesy import enu_to_geodetic
 from mission.core.agreement import Agreement, AgreementTuning
 from mission.core.controller import AgentController
 from mission.core.outcome import EXIT_FAILED, Outcome, exit_status, judged
@@ -176,13 +177,25 @@ class _AgentRecord:
         v = self.runner.vehicle
         s = v.state()
         if c.capture and self.capture is None:
-            g = self.table.own()
+            lat, lon, alt = self.geotag(s)
             self.capture = dict(agreed_utc=self.sup.decision.capture_utc, utc=self.clock.now() + self.utc_offset,
-                                lat=None if g is None else g.lat, lon=None if g is None else g.lon,
-                                alt=None if g is None else g.alt,
+                                lat=lat, lon=lon, alt=alt,
                                 position=None if s.position is None else [float(x) for x in s.position], image=None)
         if c.positions and s.position is not None:
             self.log_vehicle(now, s)
+
+    def geotag(self, s: Any) -> tuple[float | None, float | None, float | None]:
+        """Our vehicle's latitude, longitude and AMSL altitude now: its GLOBAL_POSITION_INT as every agent hears
+        it, else (not heard on the network: once seen through MAVProxy on PX4 SITL) its own link's position in
+        the region frame, taken to geodetic about the mission's origin."""
+        g = self.table.own()
+        if g is not None:
+            return g.lat, g.lon, g.alt
+        if s.position is None or self.origin is None:
+            return None, None, None
+        lat, lon, alt = enu_to_geodetic(np.array([*s.position, s.altitude or 0.0], float), self.origin)
+        log.info("%s: geotag from its own link (its GLOBAL_POSITION_INT not heard on the network)", self.runner.name)
+        return float(lat), float(lon), float(alt)
 
     def log_vehicle(self, now: float, s: Any, speed: float | None = None) -> None:
         if s.position is not None:

@@ -208,9 +208,10 @@ def test_setpoint_stream_never_pauses_when_the_controller_is_slow():
     from mission.core.controller import FleetController
     from sim import VehicleOptions
 
-    # 6 s of control with a stall every fifth step (at 20 Hz: about eight 0.5 s stalls) is the test
-    # (convergence is test_fleet_virtual's); the timeout then holds and lands everyone, as convergence would
-    cfg = fast_mission(controller="paper", converge_timeout_s=6.0)
+    # 10 s of control with a stall every fifth step (at 20 Hz: about fourteen 0.5 s stalls) is the test
+    # (convergence is test_fleet_virtual's); the timeout then holds and lands everyone, as convergence would.
+    # 6 s gave only four stalls once in CI, beside a PX4 flight on the other worker: its steps ran slow
+    cfg = fast_mission(controller="paper", converge_timeout_s=10.0)
     layout = sim_layout(cfg, 3, seed=2)
     coverage = build_coverage(cfg)
     # compiled before the flight (the console script loads the kernels from numba's cache): a first step that
