@@ -109,9 +109,10 @@ def test_reconstruct_keeps_colmap_logs_out_unless_verbose(image_set: Path, tmp_p
 
 
 def test_plan_in_a_pipe_shows_status_lines_and_quiet_shows_none() -> None:
-    proc = run("plan", "--steps", "300", "--no-rrd")
+    # 300 steps once took 0.2 s in CI, within the first 0.2 s interval: no status line before "done"
+    proc = run("plan", "--steps", "2000", "--no-rrd", interval=0.05)
     lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("plan")]
-    counts = [int(m.group(1)) for ln in lines if (m := re.match(r"plan, (\d+)/300 steps", ln))]
+    counts = [int(m.group(1)) for ln in lines if (m := re.match(r"plan, (\d+)/2000 steps", ln))]
     assert counts and counts == sorted(counts), proc.stderr
     assert lines[-1].startswith("plan: done ("), lines
     assert "agents, r = " in proc.stdout and "plan" not in proc.stdout.splitlines()[0]
