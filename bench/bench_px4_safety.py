@@ -31,6 +31,7 @@ import covphoto  # noqa: F401,E402  (before tests/ joins the path: its covphoto/
 import mission  # noqa: F401,E402   would otherwise shadow the packages as namespace packages)
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
 sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT / "tests" / "px4"))
 
@@ -38,6 +39,7 @@ from px4_flying import FLEET, HOMES, MISSION, Flight, fly, px4_target  # noqa: E
 from px4sitl import Px4Sitl, px4_dir, skip_reason  # noqa: E402
 
 from mission.config import load_mission  # noqa: E402
+from tables import print_table  # noqa: E402
 
 HEAD = ["backend", "run", "exit", "outcome", "own min m", "breaches", "observer min m", "kept", "outside Q m",
         "closest"]
@@ -88,13 +90,7 @@ def main() -> None:
         summary.append(f"{backend}: kept d_min {d_min:.1f} m in {kept_obs} of {args.runs} runs by the observer, "
                        f"{kept_own} of {args.runs} by covphoto's record; {honest} of {args.runs} runs either kept it "
                        f"or said breach")
-    print("| " + " | ".join(HEAD) + " |")
-    print("|" + "---|" * len(HEAD))
-    for r in rows:
-        print("| " + " | ".join(r) + " |")
-    print()
-    for line in summary:
-        print(line)
+    print_table(HEAD, rows, summary)
 
 
 if __name__ == "__main__":

@@ -33,11 +33,13 @@ import mission  # noqa: F401,E402   would otherwise shadow the packages as names
 import mission.fly  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
 sys.path.insert(0, str(ROOT / "tests" / "mission"))
 
 from virtual_fleet import virtual_cli  # noqa: E402
 
 from covphoto.cli import main as cli  # noqa: E402
+from tables import print_table  # noqa: E402
 
 HEAD = ["vehicles", "margin m", "seed", "exit", "outcome", "min sep m", "breaches", "H_h", "grid H_h", "H_h / grid",
         "control s"]
@@ -93,13 +95,7 @@ def main() -> None:
                 ratios.append(c["H_h"] / c["grid_H_h"])
         span = "-" if not ratios else f"{min(ratios):.2f}-{max(ratios):.2f}"
         summary.append(f"margin {margin:.2f} m: kept d_min in {kept} of {args.seeds} seeds; H_h / grid {span}")
-    print("| " + " | ".join(HEAD) + " |")
-    print("|" + "---|" * len(HEAD))
-    for r in rows:
-        print("| " + " | ".join(r) + " |")
-    print()
-    for line in summary:
-        print(line)
+    print_table(HEAD, rows, summary)
 
 
 if __name__ == "__main__":
