@@ -184,7 +184,7 @@ def test_decentralised_agents_match_the_centralised_fleet():
 
 
 class SlowController:
-    """The fleet's own controller, with every fifth step stalled for 0.5 s (a slow planner)."""
+    """The fleet's own controller, with every third step stalled for 0.5 s (a slow planner)."""
 
     def __init__(self, inner):
         self.inner = inner
@@ -196,7 +196,7 @@ class SlowController:
 
     def __call__(self, P):
         self.calls += 1
-        if self.calls % 5 == 0:
+        if self.calls % 3 == 0:
             self.stalled += 1
             time.sleep(0.5)
         return self.inner(P)
@@ -208,9 +208,9 @@ def test_setpoint_stream_never_pauses_when_the_controller_is_slow():
     from mission.core.controller import FleetController
     from sim import VehicleOptions
 
-    # 10 s of control with a stall every fifth step (at 20 Hz: about fourteen 0.5 s stalls) is the test
-    # (convergence is test_fleet_virtual's); the timeout then holds and lands everyone, as convergence would.
-    # 6 s gave only four stalls once in CI, beside a PX4 flight on the other worker: its steps ran slow
+    # 10 s of control with a stall every third step (at 20 Hz: about sixteen 0.5 s stalls) is the test
+    # (convergence is test_fleet_virtual's); the timeout or the convergence then holds and lands everyone.
+    # Every fifth step gave only four stalls twice in CI, beside a PX4 flight on the other worker
     cfg = fast_mission(controller="paper", converge_timeout_s=10.0)
     layout = sim_layout(cfg, 3, seed=2)
     coverage = build_coverage(cfg)

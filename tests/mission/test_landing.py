@@ -102,6 +102,10 @@ def test_the_climb_raises_its_setpoint_steadily_from_above_the_ground_to_the_alt
     assert alts[0] == pytest.approx(CLIMB.start_m) and alts[-1] == pytest.approx(3.0) and max(alts) <= 3.0
     steps = [(a1 - a0) / (t1 - t0) for (t0, a0), (t1, a1) in zip(v.setpoints, v.setpoints[1:]) if t1 > t0]
     assert min(steps) >= 0.0 and max(steps) <= CLIMB.speed + 1e-9
+    # the last half metre at the crawl, so the lagging z loop does not overshoot the altitude
+    high = [(a1 - a0) / (t1 - t0) for (t0, a0), (t1, a1) in zip(v.setpoints, v.setpoints[1:])
+            if t1 > t0 and a0 > 3.0 - CLIMB.slow_m + 1e-6]
+    assert high and max(high) <= CLIMB.crawl + 1e-9
     assert clock.t == pytest.approx(CLIMB.duration(3.0), abs=0.1)
     assert Climb(speed=2.0).altitude(3.0, 10.0) == 3.0 and Climb().altitude(0.3, 0.0) == 0.3
 

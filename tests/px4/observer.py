@@ -275,9 +275,11 @@ def measure_tracks(tracks_in: list[Track], origin: tuple[float, float, float], v
     return Measured(sep, outside, alt_err, offboard_s, {k: len(v[0]) for k, v in tracks.items()}, closest, sep_nl)
 
 
-#: A vehicle is up once its altitude above its take-off point is this close to the target (the take-off's own
-#: tolerance, 0.2 m, plus GLOBAL_POSITION_INT's altitude noise).
-UP_WITHIN_M = 0.3
+#: A vehicle is up once its altitude above its take-off point is this close to the target: half the flight's
+#: 0.3 m tolerance, so the coverage phase starts once the climb is over, not while the vehicle still rises
+#: through the tolerance band (at 0.3 m the first fixes of the phase were 0.32 m off, GLOBAL_POSITION_INT's
+#: altitude noise on top, on PX4 SITL).
+UP_WITHIN_M = 0.15
 
 
 def _descent_start(t: np.ndarray, vz: np.ndarray, off: np.ndarray, rate: float = 0.4, window: float = 1.0) -> float:

@@ -125,7 +125,9 @@ class Climb:
     """The altitude schedule of a take-off flown on position setpoints (OFFBOARD from the ground).
 
     The altitude setpoint starts at ``start_m`` (above the ground, so the position controller asks for lift
-    at once) and rises at ``speed`` (PX4's MPC_TKO_SPEED default, 1.5 m/s) to the mission's altitude.
+    at once), rises at ``speed`` to ``slow_m`` below the mission's altitude, then at ``crawl`` the rest of the
+    way, so PX4's lagging z loop does not carry the vehicle past it (at 1 m/s to the end, a MAVSDK vehicle on PX4
+    SITL was measured 0.335 m off its altitude, past the 0.3 m the flight holds).
 
     Attributes
     ----------
@@ -133,6 +135,8 @@ class Climb:
         Climb rate of the altitude setpoint, m/s.
     start_m : float
         The first altitude setpoint, m above the take-off point.
+    slow_m, crawl : float
+        The last ``slow_m`` below the altitude are climbed at ``crawl`` m/s.
     slack_s : float
         Time after the setpoint reached the altitude within which the vehicle must be up (else the take-off's
         own wait judges it).
@@ -142,16 +146,24 @@ class Climb:
 
     speed: float = 1.0
     start_m: float = 0.5
+    slow_m: float = 0.5
+    crawl: float = 0.3
     slack_s: float = 1.0
     period_s: float = 0.05
 
     def altitude(self, target: float, elapsed: float) -> float:
         """The altitude setpoint ``elapsed`` seconds into a climb to ``target``."""
-        return min(target, self.start_m + self.speed * max(elapsed, 0.0))
+        e = max(elapsed, 0.0)
+        knee = max(target - self.slow_m, self.start_m)
+        fast = max(knee - self.start_m, 0.0) / self.speed
+        if e <= fast:
+            return min(target, self.start_m + self.speed * e)
+        return min(target, knee + self.crawl * (e - fast))
 
     def duration(self, target: float) -> float:
         """Seconds until the setpoint reaches ``target``."""
-        return max(target - self.start_m, 0.0) / self.speed
+        knee = max(target - self.slow_m, self.start_m)
+        return max(knee - self.start_m, 0.0) / self.speed + max(target - knee, 0.0) / self.crawl
 
 
 def fly_climb(clock: Clock, climb: Climb, target: float, set_altitude: Callable[[float], None],
