@@ -3,7 +3,7 @@
 Flies ``mission/examples/px4_sitl.toml`` from PX4 SITL's homes ((1.5, 1.5), (4.5, 1.5), (1.5, 4.5)) with the
 real Fleet and pymavlink backend (``tests/mission/virtual_fleet.py``), one emulator seed per flight, and prints
 one row per flight (final H_h against the uniform grid's, the smallest distance while airborne and in which
-mission steps it was seen), then a summary: flights at rest above the grid, flights closer than the minimum
+flight phase it was seen), then a summary: flights at rest above the grid, flights closer than the minimum
 separation, mean H_h / grid.  ``--floor``/``--sigma`` replace the mission's density peak (to compare peaks).
 
     python bench/bench_rest.py --seeds 32
@@ -22,36 +22,32 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests" / "mission"))
 
-import mission.shell.fleet as fleet_module  # noqa: E402
 from mission.config import load_mission  # noqa: E402
 from mission.core.safety import min_pairwise_distance  # noqa: E402
+from mission.core.separation import SeparationRecord  # noqa: E402
 from virtual_fleet import fly_virtual  # noqa: E402
 
 HOMES = np.array([[1.5, 1.5], [4.5, 1.5], [1.5, 4.5]])
 
 
 def fly_one(cfg, seed: int) -> tuple[object, dict[str, float]]:
-    """One flight; returns the result and the smallest distance seen per set of runner steps."""
+    """One flight; returns the result and the smallest distance between airborne vehicles per flight phase, as
+    the fleet's separation watch measured it (:class:`mission.core.separation.SeparationRecord`)."""
     closest: dict[str, float] = {}
-    monitor = fleet_module.Fleet._monitor
+    sample = SeparationRecord.sample
 
-    def watched(self):
-        def distance(pts):
-            d = min_pairwise_distance(pts)
-            steps = "/".join(sorted({r.step.value for r in self.runners}))
-            closest[steps] = min(d, closest.get(steps, np.inf))
-            return d
+    def watched(self, t, phase, positions, airborne, among=None):
+        pts = np.array([positions[n] for n in positions if n in airborne]).reshape(-1, 2)
+        if len(pts) >= 2:
+            closest[phase] = min(min_pairwise_distance(pts), closest.get(phase, np.inf))
+        return sample(self, t, phase, positions, airborne, among)
 
-        inner.setattr(fleet_module, "min_pairwise_distance", distance)
-        return monitor(self)
-
-    outer, inner = pytest.MonkeyPatch(), pytest.MonkeyPatch()
-    outer.setattr(fleet_module.Fleet, "_monitor", watched)
+    mp = pytest.MonkeyPatch()
+    mp.setattr(SeparationRecord, "sample", watched)
     try:
-        result, _, _ = fly_virtual(cfg, HOMES, outer, sim_kw=dict(seed=seed))
+        result, _, _ = fly_virtual(cfg, HOMES, mp, sim_kw=dict(seed=seed))
     finally:
-        outer.undo()
-        inner.undo()
+        mp.undo()
     return result, closest
 
 
